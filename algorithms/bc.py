@@ -417,7 +417,7 @@ def main(args: Args) -> dict:
     obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
 
     policy = Policy(obs_dim, act_dim, args.hidden).to(device)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr, fused=True)
     run = Run("bc", args)
     run.write_config(device)
 

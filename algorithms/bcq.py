@@ -447,6 +447,14 @@ class EnsembleQ(nn.Module):
             x = F.relu(layer(x))
         return self.layers[-1](x).squeeze(-1)
 
+    def q1(self, obs, actions):
+        """Q_1 alone (what the actor maximises), through the first member's weights: (B, D), (B, A) -> (B,)."""
+        x = torch.cat([obs, actions], -1)
+        for i, layer in enumerate(self.layers):
+            x = torch.addmm(layer.bias[0], x, layer.weight[0])
+            x = F.relu(x) if i < len(self.layers) - 1 else x
+        return x.squeeze(-1)
+
 
 def mlp(d_in: int, hidden, d_out: int) -> nn.Sequential:
     layers, d = [], d_in
@@ -535,9 +543,9 @@ def main(args: Args) -> dict:
         target.load_state_dict(net.state_dict())
         target.requires_grad_(False)
     vae = VAE(obs_dim, act_dim, 2 * act_dim).to(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.lr)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.lr)
-    vae_opt = torch.optim.Adam(vae.parameters(), lr=args.lr)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.lr, fused=True)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.lr, fused=True)
+    vae_opt = torch.optim.Adam(vae.parameters(), lr=args.lr, fused=True)
     run = Run("bcq", args)
     run.write_config(device)
     targets = list(critic_target.parameters()) + list(actor_target.parameters())
@@ -555,7 +563,10 @@ def main(args: Args) -> dict:
         # 2. critics: soft clipped double-Q over n_target perturbed VAE candidates at s'
         with torch.no_grad(), autocast():
             rep = next_obs.repeat_interleave(args.n_target, 0)
-            q_next = critic_target(rep, actor_target(rep, vae.decode(rep))).float()
+            # one decoder call draws the candidates at s' and the actor's samples at s (same VAE weights)
+            decoded = vae.decode(torch.cat([rep, obs]))
+            candidates_next, sampled = decoded[:len(rep)], decoded[len(rep):]
+            q_next = critic_target(rep, actor_target(rep, candidates_next)).float()
             y = soft_clipped_target(q_next, rewards, dones, args.gamma, args.lmbda, args.n_target)
         with autocast():
             q_data = critic(obs, actions).float()
@@ -563,14 +574,14 @@ def main(args: Args) -> dict:
         critic_opt.zero_grad(set_to_none=True)
         loss_critic.backward()
         critic_opt.step()
-        # 3. perturbation actor: max_phi Q_1(s, a + xi_phi(s, a)), a ~ G_w(s)
+        # 3. perturbation actor: max_phi Q_1(s, a + xi_phi(s, a)), a ~ G_w(s) (drawn above)
+        critic.requires_grad_(False)  # the actor's gradient flows through Q_1; Q's own gradients are not needed
         with autocast():
-            with torch.no_grad():
-                sampled = vae.decode(obs)
-            loss_actor = -critic(obs, actor(obs, sampled))[0].float().mean()
+            loss_actor = -critic.q1(obs, actor(obs, sampled.to(obs.dtype))).float().mean()
         actor_opt.zero_grad(set_to_none=True)
         loss_actor.backward()
         actor_opt.step()
+        critic.requires_grad_(True)
         with torch.no_grad():
             torch._foreach_lerp_(targets, sources, args.tau)
         return {"critic_loss": loss_critic, "actor_loss": loss_actor, "vae_loss": loss_vae, "q_data": q_data.mean()}

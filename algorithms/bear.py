@@ -573,8 +573,8 @@ def main(args: Args) -> dict:
     multiplier = nn.ParameterDict({"log_alpha": log_alpha})
     optimizer = torch.optim.Adam([{"params": policy.parameters(), "lr": args.policy_lr},
                                   {"params": critic.parameters(), "lr": args.critic_lr},
-                                  {"params": [log_alpha], "lr": args.alpha_lr}])
-    vae_opt = torch.optim.Adam(vae.parameters(), lr=args.vae_lr)
+                                  {"params": [log_alpha], "lr": args.alpha_lr}], fused=True)
+    vae_opt = torch.optim.Adam(vae.parameters(), lr=args.vae_lr, fused=True)
     run = Run("bear", args)
     run.write_config(device)
 

@@ -547,8 +547,8 @@ def main(args: Args) -> dict:
     critic_target = EnsembleQ(obs_dim, act_dim, args.hidden, args.n_critics).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=True)
     run = Run("cdc", args)
     run.write_config(device)
     N = args.n_samples

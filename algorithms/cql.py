@@ -589,7 +589,7 @@ def main(args: Args) -> dict:
     mult = Multipliers().to(device)
     optimizer = torch.optim.Adam([{"params": actor.parameters(), "lr": args.policy_lr},
                                   {"params": critic.parameters(), "lr": args.critic_lr},
-                                  {"params": mult.parameters(), "lr": args.critic_lr}])
+                                  {"params": mult.parameters(), "lr": args.critic_lr}], fused=True)
     target_entropy = -float(act_dim)
     N = args.cql_n_actions
     run = Run("cql", args)

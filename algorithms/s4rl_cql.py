@@ -645,7 +645,7 @@ def main(args: Args) -> dict:
     mult = Multipliers().to(device)
     optimizer = torch.optim.Adam([{"params": actor.parameters(), "lr": args.policy_lr},
                                   {"params": critic.parameters(), "lr": args.critic_lr},
-                                  {"params": mult.parameters(), "lr": args.critic_lr}])
+                                  {"params": mult.parameters(), "lr": args.critic_lr}], fused=True)
     target_entropy = -float(act_dim)
     N = args.cql_n_actions
     K = 1 if args.augmentation == "adversarial" else args.n_augmentations

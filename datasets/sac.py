@@ -115,9 +115,9 @@ def main(argv=None):
     q_target.requires_grad_(False)
     log_alpha = torch.zeros((), requires_grad=True)
     target_entropy = -float(act_dim)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=lr)
-    q_opt = torch.optim.Adam(q.parameters(), lr=lr)
-    alpha_opt = torch.optim.Adam([log_alpha], lr=lr)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=lr, fused=True)
+    q_opt = torch.optim.Adam(q.parameters(), lr=lr, fused=True)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=lr, fused=True)
 
     cap = a.total_steps
     buf = {"obs": torch.zeros(cap, obs_dim), "act": torch.zeros(cap, act_dim), "rew": torch.zeros(cap),
