@@ -19,8 +19,9 @@ lambda 0.75; 10 candidates in the target; updates in the code's order (VAE, crit
 on its own optimiser; no state normalisation. Where the code departs from the paper: actions are
 selected among 100 candidates (the paper uses n = 10 for both; `--n-select 10`).
 
-Speed: the twin critics are one batched module; the 10 x batch target candidates go through the
-VAE decoder, target actor and target critics in one call each.
+Speed: the twin critics are one batched module; the 10 x batch target candidates and the actor's
+VAE samples go through the decoder in one call (both use the VAE just updated), the target actor
+and target critics in one call each; the actor step evaluates Q_1 alone, as the official code does.
 `--precision bf16` runs the networks under bfloat16 autocast with fp32 master weights.
 
     python algorithms/bcq.py --env hopper --dataset medium

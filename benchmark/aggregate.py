@@ -59,7 +59,30 @@ def table(preset_name: str, preset: dict, results: dict) -> str:
         steps = rs[0][0]["total_steps"]
         lines.append(f"| {algo} | {task} | {final[0]:.1f} ± {final[1]:.1f} | {best[0]:.1f} ± {best[1]:.1f} | "
                      f"{len(rs)} | {steps:,} | {ups:,.1f} |")
+    lines += common_budget(results)
     return "\n".join(lines) + "\n"
+
+
+def common_budget(results: dict) -> list[str]:
+    """Per task, every algorithm's score at the largest step that all of them evaluated (every seed):
+    the presets give the algorithms different step budgets, this compares them after the same number."""
+    out = []
+    for task in sorted({t for _, t in results}):
+        curves = {algo: [dict(c) for _, c in rs] for (algo, t), rs in sorted(results.items()) if t == task}
+        shared = set.intersection(*(set(c) for cs in curves.values() for c in cs))
+        if not shared:
+            continue
+        step = max(shared)
+        cells = []
+        for algo, cs in curves.items():
+            m, sd = mean_std([c[step] for c in cs])
+            cells.append(f"{algo} {m:.1f} ± {sd:.1f}")
+        out.append(f"| {task} | {step:,} | " + " · ".join(cells) + " |")
+    if not out:
+        return []
+    return ["", "Same budget: normalized score of every algorithm after the same number of gradient steps "
+            "(the largest step all of them evaluated), mean ± std over seeds.", "",
+            "| task | steps | scores |", "|---|---|---|", *out]
 
 
 def plots(results: dict, out: Path) -> list[Path]:
@@ -124,7 +147,7 @@ def write_golden(preset_name: str, results: dict) -> Path:
     return path
 
 
-def publish(preset_name: str, out: Path, text: str) -> None:
+def publish(preset_name: str, out: Path, text: str, note: str | None = None) -> None:
     dest = REPO / "benchmark" / "results" / preset_name
     dest.mkdir(parents=True, exist_ok=True)
     for f in out.iterdir():
@@ -135,7 +158,7 @@ def publish(preset_name: str, out: Path, text: str) -> None:
         begin, end = "<!-- cpu-table -->", "<!-- /cpu-table -->"
         if begin in s and end in s:
             links = " ".join(f"[{p.stem}](benchmark/results/cpu/{p.name})" for p in sorted(dest.glob("*.png")))
-            block = f"{begin}\n{text}\nLearning curves: {links}\n{end}"
+            block = f"{begin}\n" + (f"{note}\n\n" if note else "") + f"{text}\nLearning curves: {links}\n{end}"
             readme.write_text(s[: s.index(begin)] + block + s[s.index(end) + len(end):])
 
 
@@ -147,6 +170,7 @@ def main(argv=None):
     p.add_argument("--publish", action="store_true")
     p.add_argument("--check", action="store_true")
     p.add_argument("--write-golden", action="store_true")
+    p.add_argument("--note", default=None, help="a paragraph put above the table in README.md (with --publish)")
     p.add_argument("--elapsed", type=int, default=None, help="seconds the driver ran (for the summary line)")
     a = p.parse_args(argv)
     preset, run_dir = load_preset(a.preset), Path(a.run_dir)
@@ -167,7 +191,7 @@ def main(argv=None):
     if a.write_golden:
         print(f"wrote {write_golden(a.preset, results)}")
     if a.publish:
-        publish(a.preset, out, text)
+        publish(a.preset, out, text, a.note)
     sys.exit(1 if failed else 0)
 
 

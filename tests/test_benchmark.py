@@ -86,6 +86,18 @@ def test_check_passes_within_tolerance_and_names_regressions(smoke_local, monkey
     assert agg.check("smoke", results) == 1
 
 
+def test_same_budget_table_compares_at_the_largest_step_every_algorithm_evaluated():
+    from benchmark.aggregate import common_budget
+
+    summary = {}
+    results = {("bc", "hopper-medium"): [(summary, [(1000, 10.0), (2000, 20.0), (3000, 30.0)]),
+                                         (summary, [(1000, 12.0), (2000, 30.0), (3000, 31.0)])],
+               ("cql", "hopper-medium"): [(summary, [(500, 5.0), (2000, 40.0), (4000, 60.0)])]}
+    (row,) = [l for l in common_budget(results) if l.startswith("| hopper-medium")]
+    assert row == "| hopper-medium | 2,000 | bc 25.0 ± 5.0 · cql 40.0 ± 0.0 |"
+    assert common_budget({("bc", "t"): [(summary, [(1, 1.0)])], ("cql", "t"): [(summary, [(2, 1.0)])]}) == []
+
+
 def slurm_available() -> str | None:
     if shutil.which("sbatch") is None:
         return "sbatch is not installed (.ci/run installs slurm-wlm with benchmark/local_slurm.sh)"
