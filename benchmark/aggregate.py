@@ -183,7 +183,7 @@ def main(argv=None):
     (out / "results.md").write_text(text)
     pngs = plots(results, out)
     n = sum(len(v) for v in results.values())
-    failed = [m for m in missing if (run_dir / "logs" / f"{m}.log").exists()]
+    failed = [m for m in missing if (run_dir / "logs" / f"{m}.failed").exists()]  # written by run_one.sh
     took = f" in {a.elapsed // 60} min {a.elapsed % 60} s" if a.elapsed is not None else ""
     print(f"summary{took}: {n} runs with results, {len(failed)} failed, {len(missing) - len(failed)} not run"
           + (f"; failed: {', '.join(failed)}" if failed else ""))
