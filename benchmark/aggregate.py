@@ -104,7 +104,8 @@ def plots(results: dict, out: Path) -> list[Path]:
             mean, std = scores.mean(0), scores.std(0)
             ax.plot(steps[:n], mean, label=algo)
             ax.fill_between(steps[:n], mean - std, mean + std, alpha=0.2)
-        ax.set(title=task, xlabel="gradient steps", ylabel="normalized score")
+        ax.set_xscale("log")  # budgets differ by 10x between scripts: a log axis keeps the short ones readable
+        ax.set(title=task, xlabel="gradient steps (log scale)", ylabel="normalized score")
         ax.grid(alpha=0.3)
         ax.legend()
         fig.tight_layout()

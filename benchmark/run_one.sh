@@ -6,6 +6,7 @@ name=${line%%$'\t'*}
 cmd=${line#*$'\t'}
 logs="${OFFRL_RUN_DIR:-runs}/logs"
 mkdir -p "$logs"
+rm -f "$logs/$name.failed"  # a run that is still going is neither done nor failed
 start=$(date +%s)
 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 bash -c "$cmd" > "$logs/$name.log" 2>&1
 rc=$?
@@ -14,6 +15,7 @@ if [ $rc -eq 0 ]; then
   score=$(tail -n 1 "$logs/$name.log" | python -c "import json,sys; d=json.load(sys.stdin); s=d['final_normalized_score']; print('n/a' if s is None else f'{s:.1f}')" 2>/dev/null || echo "?")
   echo "done   $name  ${secs}s  normalized score $score"
 else
+  echo "$rc" > "$logs/$name.failed"
   echo "FAILED $name  ${secs}s  exit $rc  (log: $logs/$name.log)"
   tail -n 3 "$logs/$name.log" | sed 's/^/         /'
 fi
