@@ -121,3 +121,14 @@ def test_smoke_through_local_slurm_collects_the_same_files(smoke_local, tmp_path
         # one thread, fixed seeds: the same numbers on both paths
         assert local[name]["final_normalized_score"] == pytest.approx(slurm[name]["final_normalized_score"]), name
     assert (tmp_path / "slurm" / "report" / "results.md").exists()
+
+
+def test_speed_driver_rejects_bad_input_with_a_clear_error(tmp_path):
+    from benchmark import speed
+
+    with pytest.raises(SystemExit, match="build it with"):
+        speed.main(["--data", str(tmp_path / "missing.hdf5")])
+    data = tmp_path / "d.hdf5"
+    data.write_bytes(b"")
+    with pytest.raises(SystemExit, match="no speed settings for 'nope'"):
+        speed.main(["--data", str(data), "--algos", "nope"])
