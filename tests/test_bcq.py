@@ -66,6 +66,18 @@ def test_select_action_takes_the_argmax_of_q1():
     torch.testing.assert_close(chosen, cands[torch.arange(4), q1.argmax(1)])
 
 
+def test_q1_is_the_first_critic_and_passes_gradients_to_the_actions_only():
+    torch.manual_seed(0)
+    critic = bcq.EnsembleQ(3, 2)
+    obs, actions = torch.randn(5, 3), torch.randn(5, 2, requires_grad=True)
+    torch.testing.assert_close(critic.q1(obs, actions), critic(obs, actions)[0])
+    assert not torch.allclose(critic.q1(obs, actions), critic(obs, actions)[1])
+    critic.requires_grad_(False)  # as in the actor step
+    critic.q1(obs, actions).sum().backward()
+    assert actions.grad is not None and actions.grad.abs().sum() > 0
+    assert all(p.grad is None for p in critic.parameters())
+
+
 def test_cli_runs(tiny_dataset, tmp_path):
     run_cli(["algorithms/bcq.py", "--dataset-path", str(tiny_dataset("hopper", "medium")), "--total-steps", "6",
              "--log-every", "3", "--eval-every", "3", "--eval-episodes", "1", "--threads", "1", "--device", "cpu",

@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 
 import pytest
 
@@ -67,6 +68,24 @@ def test_a_failed_run_is_reported_and_does_not_stop_the_others(tmp_path):
     assert p.returncode == 1
     assert "FAILED cql__hopper-medium__s0" in p.stdout and "unknown --precision" in p.stdout
     assert "done   bc__hopper-medium__s0" in p.stdout and "1 failed" in p.stdout
+
+
+def test_a_run_with_a_log_but_no_failure_mark_counts_as_not_run(tmp_path):
+    """A run still going in another driver has a log and no summary: it is not a failure."""
+    presets = tmp_path / "presets.toml"
+    presets.write_text('[t]\ndescription = "test"\ntasks = ["hopper-medium"]\nseeds = [0]\ncommon = []\n'
+                       '[t.algos]\nbc = ["--total-steps", "5"]\n')
+    logs = tmp_path / "runs" / "logs"
+    logs.mkdir(parents=True)
+    (logs / "bc__hopper-medium__s0.log").write_text("step 1 ...\n")
+    env = os.environ | {"OFFRL_PRESETS": str(presets)}
+    agg = lambda: subprocess.run([sys.executable, "-m", "benchmark.aggregate", "t", "--run-dir", str(tmp_path / "runs")],
+                                 cwd=REPO, env=env, capture_output=True, text=True)
+    p = agg()
+    assert p.returncode == 0 and "0 failed, 1 not run" in p.stdout, p.stdout + p.stderr
+    (logs / "bc__hopper-medium__s0.failed").write_text("1\n")
+    p = agg()
+    assert p.returncode == 1 and "1 failed" in p.stdout and "failed: bc__hopper-medium__s0" in p.stdout
 
 
 def test_check_passes_within_tolerance_and_names_regressions(smoke_local, monkeypatch, tmp_path):
