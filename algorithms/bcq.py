@@ -195,17 +195,28 @@ def load_minari(dataset_id: str) -> dict:
 
 
 def dataset_path(args) -> Path:
-    """The built dataset's file, building it first (as a subprocess, with its progress) if it is missing."""
+    """The built dataset's file, (re)built first (a subprocess, with its progress) if it is missing or
+    stale: made by an older recipe or from policies the manifest no longer ships (`datasets.build --check`)."""
     data_dir = Path(os.environ.get("OFFRL_DATA_DIR", REPO / "datasets" / "data"))
     path = data_dir / f"offrl-{args.env}-{args.dataset}-s0.hdf5"
-    if not path.exists():
-        if not (REPO / "datasets" / "build.py").exists():
-            raise DataError(f"{path} is missing and the dataset builder (datasets/) is not beside this script; "
-                            f"pass --dataset-path FILE.")
+    has_builder = (REPO / "datasets" / "build.py").exists()
+    build = [sys.executable, "-m", "datasets.build", "--env", args.env, "--dataset", args.dataset]
+    if path.exists():
+        if not has_builder:
+            return path
+        check = subprocess.run(build + ["--check", str(path)], cwd=REPO, capture_output=True, text=True)
+        if check.returncode == 0:
+            return path
+        if check.returncode != 3:
+            raise DataError(f"checking {path} failed: {check.stderr.strip() or check.stdout.strip()}")
+        print(f"{path.name} is {check.stdout.strip()}; building it again ...", file=sys.stderr, flush=True)
+    elif not has_builder:
+        raise DataError(f"{path} is missing and the dataset builder (datasets/) is not beside this script; "
+                        f"pass --dataset-path FILE.")
+    else:
         print(f"building {path.name} (first use) ...", file=sys.stderr, flush=True)
-        cmd = [sys.executable, "-m", "datasets.build", "--env", args.env, "--dataset", args.dataset, "--out", str(path)]
-        if subprocess.run(cmd, cwd=REPO).returncode != 0:
-            raise DataError(f"building the dataset failed: {' '.join(cmd)}")
+    if subprocess.run(build + ["--out", str(path)], cwd=REPO).returncode != 0:
+        raise DataError(f"building the dataset failed: {' '.join(build + ['--out', str(path)])}")
     return path
 
 

@@ -6,9 +6,13 @@ The last line printed is the written file's path. Kinds:
 
 - D4RL kinds: `random` (uniform actions), `medium`, `expert`, `medium-replay`, `medium-expert`.
 - Noisy kinds of the MOReL paper (defined in BRAC, Wu et al. 2019), from a partially trained policy
-  pi_p (return ~1000, halfcheetah ~4000): `pure` (pi_p), `eps-1` / `eps-3` (with probability 0.1 /
-  0.3 a uniform random action instead), `gauss-1` / `gauss-3` (N(0, 0.1^2) / N(0, 0.3^2) noise added
-  to pi_p's action, then clipped to [-1, 1]).
+  pi_p (return ~1000, halfcheetah ~4000): `pure` (pi_p alone), `eps-1` / `eps-3` (with probability
+  0.1 / 0.3 a uniform random action instead of pi_p's), `gauss-1` / `gauss-3` (N(0, 0.1^2) /
+  N(0, 0.3^2) noise added to pi_p's sampled action, then clipped to [-1 + 1e-3, 1 - 1e-3]).
+  As in BRAC's official data configs (behavior_regularized_offline_rl/brac/configs/dcfg_*.py), a
+  noisy kind is a mixture collected in three consecutive parts: 20% uniform random actions, 40% pi_p,
+  40% noisy pi_p (`--noisy-mix brac`, the default); `--noisy-mix none` gives 100% noisy pi_p, the
+  single-policy reading of the definition (file name tagged `-nomix`).
 
 Actions are sampled from the stochastic policy, as D4RL did. `terminals` mark true terminations;
 `timeouts` mark time-limit ends and the cut at the end of the data. `medium-replay` is rebuilt,
@@ -27,11 +31,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .envs import ENVS, POLICY_DIR, check_env, check_kind, data_dir, make_env, normalized_score
+from .envs import ENVS, NOISY_KINDS, POLICY_DIR, check_env, check_kind, data_dir, make_env, normalized_score
 from .policy import NumpyActor, sha256
 
-BUILDER_VERSION = "1"
+BUILDER_VERSION = "2"
 DEFAULT_SIZE = 1_000_000
+# What a file of each kind is made of changes rarely; when it does, that kind's recipe version goes up
+# and files built by an older recipe are stale (`--check`). 2: the noisy kinds became BRAC's mixture.
+RECIPE_VERSION = {"random": 1, "medium": 1, "expert": 1, "medium-replay": 1, "medium-expert": 1,
+                  "pure": 1, "eps-1": 2, "eps-3": 2, "gauss-1": 2, "gauss-3": 2}
+NOISY_MIX = {"brac": (0.2, 0.4, 0.4), "none": (0.0, 0.0, 1.0)}  # uniform random, pi_p, noisy pi_p
+GAUSS_CLIP = 1.0 - 1e-3  # BRAC's GaussianRandomSoftPolicy clips 1e-3 inside the action bounds
 
 
 def load_manifest() -> dict:
@@ -51,9 +61,9 @@ def policy_entry(env: str, role: str) -> dict:
     return man["envs"][env][role]
 
 
-def default_path(env: str, kind: str, size: int | None, seed: int) -> Path:
+def default_path(env: str, kind: str, size: int | None, seed: int, noisy_mix: str = "brac") -> Path:
     """Named `offrl-...` so a built file cannot be mistaken for an original D4RL file."""
-    tag = "" if size is None else f"-n{size}"
+    tag = ("" if size is None else f"-n{size}") + ("-nomix" if noisy_mix != "brac" and kind in NOISY_KINDS[1:] else "")
     return data_dir() / f"offrl-{env}-{kind}{tag}-s{seed}.hdf5"
 
 
@@ -77,7 +87,7 @@ def rollout(env_name: str, actor: NumpyActor | None, n: int, rng: np.random.Gene
             if eps > 0 and rng.random() < eps:
                 act = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             if gauss > 0:
-                act = np.clip(act + gauss * rng.standard_normal(act_dim).astype(np.float32), -1.0, 1.0)
+                act = np.clip(act + gauss * rng.standard_normal(act_dim).astype(np.float32), -GAUSS_CLIP, GAUSS_CLIP)
         next_obs, r, term, trunc, _ = env.step(act)
         out["observations"][i], out["actions"][i], out["rewards"][i] = obs, act, r
         out["next_observations"][i], out["terminals"][i], out["timeouts"][i] = next_obs, term, trunc and not term
@@ -109,11 +119,14 @@ def episode_returns(data: dict) -> np.ndarray:
 
 
 def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str | Path | None = None,
-          quiet: bool = False) -> Path:
+          quiet: bool = False, noisy_mix: str = "brac") -> Path:
     check_env(env)
     check_kind(kind)
+    if noisy_mix not in NOISY_MIX:
+        raise SystemExit(f"error: unknown --noisy-mix '{noisy_mix}'. Choose one of: {', '.join(NOISY_MIX)}.")
     rng = np.random.default_rng(seed)
-    attrs = {"env": env, "env_id": ENVS[env][0], "dataset": kind, "seed": seed, "builder_version": BUILDER_VERSION}
+    attrs = {"env": env, "env_id": ENVS[env][0], "dataset": kind, "seed": seed, "builder_version": BUILDER_VERSION,
+             "recipe_version": RECIPE_VERSION[kind]}
     policies = []
 
     def actor_for(role):
@@ -158,11 +171,26 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
         data = concat(parts)
         attrs["replay_rebuilt"] = ("rebuilt by rolling out the SAC run's saved snapshots in the proportions "
                                    "its replay buffer received them, not the buffer itself")
-    else:  # noisy kinds
+    else:  # noisy kinds: BRAC's dcfg_* mixture, its three parts collected one after the other
         eps = {"eps-1": 0.1, "eps-3": 0.3}.get(kind, 0.0)
         gauss = {"gauss-1": 0.1, "gauss-3": 0.3}.get(kind, 0.0)
-        data = rollout(env, actor_for("noisy"), n, rng, seed, eps=eps, gauss=gauss, desc=f"{env}-{kind}", quiet=quiet)
-        attrs |= {"eps": eps, "gauss_std": gauss}
+        pi_p = actor_for("noisy")
+        mix = "none" if kind == "pure" else noisy_mix
+        n_random, n_pure = (int(n * f) for f in NOISY_MIX[mix][:2])  # BRAC's get_sample_counts rounding
+        plan = [("uniform random", None, n_random, {}), ("pi_p", pi_p, n_pure, {}),
+                ("noisy pi_p", pi_p, n - n_random - n_pure, {"eps": eps, "gauss": gauss})]
+        parts, by_part = [], {}
+        for j, (name, actor, count, noise) in enumerate(p for p in plan if p[2] > 0):
+            part = rollout(env, actor, count, rng, seed + 1_000_000 * j, desc=f"{env}-{kind} {name}", quiet=quiet,
+                           **noise)
+            parts.append(part)
+            r = episode_returns(cut_last_episode(part) if (part["terminals"] | part["timeouts"]).sum() > 1 else part)
+            by_part[name] = {"transitions": count, "episodes": len(r), "return_mean": float(np.mean(r)),
+                             "return_std": float(np.std(r))}
+        data = concat(parts)
+        attrs |= {"eps": eps, "gauss_std": gauss, "noisy_mix": mix,
+                  "mix_fractions": "uniform random {}, pi_p {}, noisy pi_p {}".format(*NOISY_MIX[mix]),
+                  "returns_by_part": json.dumps(by_part)}
 
     rets = episode_returns(cut_last_episode(data)) if (data["terminals"] | data["timeouts"]).sum() > 1 else episode_returns(data)
     attrs |= {"behaviour_policy": ";".join(policies) or "uniform random",
@@ -170,9 +198,42 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
               "behaviour_return_mean": float(np.mean(rets)), "behaviour_return_std": float(np.std(rets)),
               "behaviour_normalized_score": float(normalized_score(env, np.mean(rets))),
               "ref_min_score": ENVS[env][1], "ref_max_score": ENVS[env][2]}
-    path = Path(out) if out else default_path(env, kind, size, seed)
+    path = Path(out) if out else default_path(env, kind, size, seed, noisy_mix)
     write_hdf5(path, data, attrs)
     return path
+
+
+def stale_reason(path: str | Path, env: str, kind: str, noisy_mix: str = "brac") -> str | None:
+    """Why the file at `path` differs from what `build(env, kind)` makes now (None: it is current).
+
+    A file is stale when it holds another env or kind, was made by an older recipe of its kind, or was
+    rolled out from behaviour policies that the manifest no longer ships (a retrained expert, say)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+    except OSError as e:
+        return f"it is not a readable HDF5 file ({e})"
+    if (attrs.get("env"), attrs.get("dataset")) != (env, kind):
+        return f"it holds {attrs.get('env')}-{attrs.get('dataset')}, not {env}-{kind}"
+    if int(attrs.get("recipe_version", 1)) != RECIPE_VERSION[kind]:
+        return f"it was built by recipe {attrs.get('recipe_version', 1)} of '{kind}'; the builder is at {RECIPE_VERSION[kind]}"
+    if kind in NOISY_KINDS[1:] and attrs.get("noisy_mix") != noisy_mix:
+        return f"its noisy mix is '{attrs.get('noisy_mix')}', not '{noisy_mix}'"
+    used = set(filter(None, str(attrs.get("behaviour_policy", "")).split(";"))) - {"uniform random"}
+    man = load_manifest()["envs"].get(env, {})
+    if kind == "medium-replay":
+        shipped = {f"{e['file']}:{e['sha256']}" for e in man.get("replay", {}).get("snapshots", [])}
+        if not used <= shipped:
+            return "its replay snapshots are not the shipped ones"
+        return None
+    roles = {"medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"]}.get(
+        kind, [] if kind == "random" else ["noisy"])
+    shipped = {f"{man[r]['file']}:{man[r]['sha256']}" for r in roles if r in man}
+    if used != shipped:
+        return f"it was rolled out from {sorted(used) or 'no policy'}, but the manifest now ships {sorted(shipped)}"
+    return None
 
 
 def write_hdf5(path: Path, data: dict, attrs: dict) -> None:
@@ -197,11 +258,23 @@ def main(argv=None):
     p.add_argument("--size", type=int, default=None, help="transitions (default 1M; medium-replay: the buffer's size)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output file (default datasets/data/offrl-ENV-KIND-sSEED.hdf5)")
+    p.add_argument("--noisy-mix", default="brac", choices=list(NOISY_MIX),
+                   help="noisy kinds: BRAC's 20/40/40 mixture of uniform random, pi_p and noisy pi_p (brac), "
+                        "or noisy pi_p alone (none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--check", metavar="FILE", default=None,
+                   help="build nothing: exit 0 if FILE is what this command would build now, else print why "
+                        "not and exit 3")
     a = p.parse_args(argv)
+    if a.check:
+        check_env(a.env)
+        check_kind(a.dataset)
+        reason = stale_reason(a.check, a.env, a.dataset, a.noisy_mix)
+        print(f"stale: {reason}" if reason else "current", flush=True)
+        raise SystemExit(3 if reason else 0)
     if a.size is not None and a.size < 2:
         raise SystemExit("error: --size must be at least 2 transitions.")
-    path = build(a.env, a.dataset, a.size, a.seed, a.out, a.quiet)
+    path = build(a.env, a.dataset, a.size, a.seed, a.out, a.quiet, a.noisy_mix)
     print(path, flush=True)
 
 

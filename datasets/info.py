@@ -3,6 +3,7 @@
     python -m datasets.info datasets/data/offrl-hopper-medium-s0.hdf5
     python -m datasets.info --minari-id mujoco/hopper/medium-v0
     python -m datasets.info --manifest        # the shipped behaviour policies as a markdown table
+    python -m datasets.info --table FILE ...  # built files as the README's markdown table
 """
 from __future__ import annotations
 
@@ -47,14 +48,39 @@ def manifest_table() -> str:
     return "\n".join(rows)
 
 
+def dataset_table(files: list[str]) -> str:
+    """One markdown row per built file: size, episodes, episode return and its normalized score, and for
+    the noisy kinds' mixtures the mean episode return of each part (uniform random / pi_p / noisy pi_p)."""
+    import json
+
+    from .envs import normalized_score
+
+    rows = ["| env | kind | transitions | episodes | episode return | normalized | parts: random / π_p / noisy π_p |",
+            "|---|---|---|---|---|---|---|"]
+    for f in files:
+        data = load_hdf5(f)
+        a, d = data["attrs"], describe(data)
+        parts = json.loads(a["returns_by_part"]) if "returns_by_part" in a else {}
+        mix = " / ".join(f"{parts[k]['return_mean']:.1f}" if k in parts else "–"
+                         for k in ("uniform random", "pi_p", "noisy pi_p")) if len(parts) > 1 else ""
+        mean, std = float(a["behaviour_return_mean"]), float(a["behaviour_return_std"])
+        rows.append(f"| {a['env']} | {a['dataset']} | {d['transitions']:,} | {d['episodes']:,} | {mean:.1f} ± {std:.1f} "
+                    f"| {float(normalized_score(str(a['env']), mean)):.1f} | {mix} |")
+    return "\n".join(rows)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", nargs="?")
     p.add_argument("--minari-id")
     p.add_argument("--manifest", action="store_true", help="print the shipped policies as a markdown table")
+    p.add_argument("--table", nargs="+", metavar="FILE", help="print these built files as a markdown table")
     a = p.parse_args(argv)
     if a.manifest:
         print(manifest_table())
+        return
+    if a.table:
+        print(dataset_table(a.table))
         return
     if not (a.file or a.minari_id):
         p.error("give a FILE or --minari-id")

@@ -146,12 +146,15 @@ def test_diverging_loss_stops_the_run():
 
 
 def test_missing_dataset_is_built_on_first_use(tmp_path, monkeypatch):
-    """dataset_path() runs the builder CLI as a subprocess when the built file is missing."""
+    """dataset_path() runs the builder CLI as a subprocess when the built file is missing, and only
+    asks the builder's --check when it exists."""
     monkeypatch.setenv("OFFRL_DATA_DIR", str(tmp_path))
     calls = []
 
-    def fake_run(cmd, cwd):
+    def fake_run(cmd, cwd, **kw):
         calls.append(cmd)
+        if "--check" in cmd:
+            return subprocess.CompletedProcess(cmd, 0, "current\n", "")
         Path(cmd[cmd.index("--out") + 1]).write_bytes(b"")
         return subprocess.CompletedProcess(cmd, 0)
 
@@ -160,7 +163,33 @@ def test_missing_dataset_is_built_on_first_use(tmp_path, monkeypatch):
     assert path == tmp_path / "offrl-walker2d-expert-s0.hdf5"
     assert calls[0][1:7] == ["-m", "datasets.build", "--env", "walker2d", "--dataset", "expert"]
     bc.dataset_path(bc.Args(env="walker2d", dataset="expert"))
-    assert len(calls) == 1, "an existing dataset is not rebuilt"
+    assert len(calls) == 2 and "--check" in calls[1], "an existing, current dataset is checked, not rebuilt"
+
+
+def test_stale_dataset_is_rebuilt(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """A built file rolled out from a policy the manifest no longer ships is built again (the real
+    builder's --check decides; the rebuild itself is faked to keep the test short)."""
+    import shutil
+
+    monkeypatch.setenv("OFFRL_DATA_DIR", str(tmp_path))
+    path = tmp_path / "offrl-hopper-expert-s0.hdf5"
+    shutil.copy(tiny_dataset("hopper", "expert"), path)
+    real_run, builds = subprocess.run, []
+
+    def run(cmd, cwd, **kw):
+        if "--check" in cmd:
+            return real_run(cmd, cwd=cwd, **kw)
+        builds.append(cmd)
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(bc.subprocess, "run", run)
+    bc.dataset_path(bc.Args(env="hopper", dataset="expert"))
+    assert builds == [], "a current file is used as it is"
+    with h5py.File(path, "a") as f:
+        f.attrs["behaviour_policy"] = "hopper/actor_0050000.npz:" + "0" * 64  # an older expert
+    bc.dataset_path(bc.Args(env="hopper", dataset="expert"))
+    assert len(builds) == 1 and builds[0][-2:] == ["--out", str(path)]
+    assert "stale: it was rolled out from" in capsys.readouterr().err
 
 
 @pytest.mark.slow

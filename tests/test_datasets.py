@@ -140,6 +140,12 @@ def test_minari_round_trip(tiny_dataset, tmp_path, monkeypatch):
 def test_info_cli(tiny_dataset):
     out = run_cli(["-m", "datasets.info", str(tiny_dataset("hopper", "medium"))]).stdout
     assert "transitions 2,000" in out and "behaviour_normalized_score" in out
+    rows = run_cli(["-m", "datasets.info", "--table", str(tiny_dataset("hopper", "medium")),
+                    str(tiny_dataset("hopper", "eps-3"))]).stdout.strip().splitlines()
+    assert len(rows) == 4 and rows[2].startswith("| hopper | medium | 2,000 |") and rows[2].endswith("|  |")
+    with h5py.File(tiny_dataset("hopper", "eps-3")) as f:
+        parts = json.loads(f.attrs["returns_by_part"])
+    assert rows[3].endswith(" / ".join(f"{p['return_mean']:.1f}" for p in parts.values()) + " |")
 
 
 # ---- bad input: one clear message each ----
@@ -174,3 +180,51 @@ def test_builder_prints_path_last(tmp_path):
                  "--quiet"])
     assert p.stdout.strip().splitlines()[-1] == str(out) and out.exists()
     assert not list(tmp_path.glob("*.tmp")), "no half-written file is left behind"
+
+
+def test_noisy_kinds_are_bracs_mixture(tiny_dataset, tmp_path):
+    """BRAC's dcfg_eps*/dcfg_gaussian* configs: 20% uniform random, 40% pi_p, 40% noisy pi_p, in that
+    order, each part ending on an episode boundary; gauss noise is clipped 1e-3 inside the bounds."""
+    with h5py.File(tiny_dataset("hopper", "gauss-3")) as f:
+        attrs, actions = dict(f.attrs), f["actions"][()]
+        ends = f["terminals"][()] | f["timeouts"][()]
+    parts = json.loads(attrs["returns_by_part"])
+    assert list(parts) == ["uniform random", "pi_p", "noisy pi_p"] and attrs["noisy_mix"] == "brac"
+    assert [p["transitions"] for p in parts.values()] == [TINY // 5, 2 * TINY // 5, 2 * TINY // 5]
+    assert ends[TINY // 5 - 1] and ends[3 * TINY // 5 - 1], "a policy switch closes the episode"
+    assert parts["uniform random"]["return_mean"] < parts["pi_p"]["return_mean"]
+    assert np.abs(actions[3 * TINY // 5:]).max() <= 1 - 1e-3 + 1e-7
+    # pure is pi_p alone; --noisy-mix none gives the noisy policy alone, in a file tagged -nomix
+    assert list(json.loads(dict(h5py.File(tiny_dataset("hopper", "pure")).attrs)["returns_by_part"])) == ["noisy pi_p"]
+    p = run_cli(["-m", "datasets.build", "--env", "hopper", "--dataset", "eps-3", "--size", "300", "--noisy-mix",
+                 "none", "--quiet"], env={"OFFRL_DATA_DIR": str(tmp_path)})
+    path = p.stdout.strip().splitlines()[-1]
+    assert path.endswith("offrl-hopper-eps-3-n300-nomix-s0.hdf5")
+    with h5py.File(path) as f:
+        assert f.attrs["noisy_mix"] == "none" and list(json.loads(f.attrs["returns_by_part"])) == ["noisy pi_p"]
+
+
+def test_stale_files_are_told_apart(tiny_dataset, tmp_path):
+    from datasets.build import stale_reason
+
+    path = tmp_path / "eps.hdf5"
+    path.write_bytes(tiny_dataset("hopper", "eps-1").read_bytes())
+    assert stale_reason(path, "hopper", "eps-1") is None
+    assert "holds hopper-eps-1" in stale_reason(path, "hopper", "eps-3")
+    assert "noisy mix is 'brac'" in stale_reason(path, "hopper", "eps-1", noisy_mix="none")
+    with h5py.File(path, "a") as f:
+        f.attrs["recipe_version"] = 1  # the single-policy eps-1 of builder version 1
+    assert "older recipe" not in (stale_reason(path, "hopper", "eps-1") or "") and \
+        "recipe 1 of 'eps-1'" in stale_reason(path, "hopper", "eps-1")
+    medium = tmp_path / "medium.hdf5"
+    medium.write_bytes(tiny_dataset("hopper", "medium").read_bytes())
+    assert stale_reason(medium, "hopper", "medium") is None
+    with h5py.File(medium, "a") as f:
+        f.attrs["behaviour_policy"] = "hopper/actor_0040000.npz:" + "0" * 64
+    assert "manifest now ships" in stale_reason(medium, "hopper", "medium")
+    replay = tiny_dataset("hopper", "medium-replay")
+    assert stale_reason(replay, "hopper", "medium-replay") is None
+    (tmp_path / "bad.hdf5").write_bytes(b"not hdf5")
+    assert "not a readable HDF5 file" in stale_reason(tmp_path / "bad.hdf5", "hopper", "medium")
+    p = run_cli(["-m", "datasets.build", "--env", "hopper", "--dataset", "medium", "--check", str(medium)], check=False)
+    assert p.returncode == 3 and p.stdout.startswith("stale:")
