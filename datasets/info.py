@@ -35,16 +35,16 @@ def manifest_table() -> str:
     from .envs import POLICY_DIR
 
     man = json.loads((POLICY_DIR / "manifest.json").read_text())
-    rows = ["| env | role | SAC env steps | return (10 stochastic episodes) | normalized |", "|---|---|---|---|---|"]
+    rows = ["| env | role | SAC env steps | return (stochastic policy) | episodes | normalized |", "|---|---|---|---|---|---|"]
     for env, roles in man["envs"].items():
         for role in ("medium", "expert", "noisy"):
             if role in roles:
                 r = roles[role]
                 rows.append(f"| {env} | {role} | {r['step']:,} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | "
-                            f"{r['normalized_score']:.1f} |")
+                            f"{r.get('episodes', 10)} | {r['normalized_score']:.1f} |")
         if "replay" in roles:
             rp = roles["replay"]
-            rows.append(f"| {env} | replay | {len(rp['snapshots'])} snapshots, 0 to {rp['medium_step']:,} | | |")
+            rows.append(f"| {env} | replay | {len(rp['snapshots'])} snapshots, 0 to {rp['medium_step']:,} | | | |")
     return "\n".join(rows)
 
 

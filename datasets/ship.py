@@ -5,7 +5,8 @@
 Roles (see datasets/build.py):
 - `medium`: the earliest snapshot whose normalized score is nearest D4RL's medium level
   (hopper 45, halfcheetah 40, walker2d 60, ant 80), within 10 points of the best match;
-- `expert`: the best snapshot;
+- `expert`: of the `--expert-candidates` snapshots with the best logged score (10 episodes each, so
+  the single best is partly luck), the one with the best mean over `--expert-episodes` fresh episodes;
 - `noisy`: the snapshot with return nearest 1000 (halfcheetah 4000): BRAC's partially trained pi_p;
 - `replay`: the snapshots every `--replay-window` steps up to the medium one, to rebuild medium-replay.
 Each chosen policy is re-evaluated over `--eval-episodes` stochastic episodes for the manifest.
@@ -42,13 +43,26 @@ def choose(log: list[dict], env: str, roles: set[str]) -> dict[str, dict]:
     return picks
 
 
+def pick_expert(log: list[dict], score, candidates: int) -> tuple[dict, np.ndarray]:
+    """The best of the `candidates` top logged snapshots by a fresh evaluation `score(step) -> returns`
+    (the max of noisy 10-episode estimates overstates the snapshot it picks; a second look de-biases)."""
+    top = sorted(log, key=lambda r: r["normalized"], reverse=True)[:candidates]
+    results = [(rec, score(rec["step"])) for rec in top]
+    for rec, rets in results:
+        print(f"  expert candidate step {rec['step']}: logged {rec['return_mean']:.1f}, fresh "
+              f"{rets.mean():.1f} ± {rets.std():.1f} over {len(rets)} episodes")
+    return max(results, key=lambda rr: rr[1].mean())
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", required=True)
     p.add_argument("--run", default=None, help="SAC work dir (default datasets/sac_runs/<env>_s0)")
     p.add_argument("--roles", default="medium,expert,noisy,replay")
     p.add_argument("--replay-window", type=int, default=20_000)
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes of the manifest's return (not expert)")
+    p.add_argument("--expert-candidates", type=int, default=5, help="top logged snapshots re-evaluated for expert")
+    p.add_argument("--expert-episodes", type=int, default=30, help="fresh episodes per expert candidate")
     a = p.parse_args(argv)
     check_env(a.env)
     run = Path(a.run or Path(__file__).parent / "sac_runs" / f"{a.env}_s0")
@@ -69,11 +83,18 @@ def main(argv=None):
         shutil.copyfile(src, dst)
         return {"file": f"{a.env}/{dst.name}", "step": step, "sha256": sha256(dst)}
 
+    fresh = {}
+    if "expert" in roles:
+        snap = lambda step: NumpyActor.load(run / "snapshots" / f"actor_{step:07d}.npz")
+        picks["expert"], fresh["expert"] = pick_expert(
+            log, lambda step: evaluate(snap(step), a.env, a.expert_episodes, seed=20_000), a.expert_candidates)
     for role in ("medium", "expert", "noisy"):
         if role not in roles:
             continue
         rec = ship(picks[role]["step"])
-        rets = evaluate(NumpyActor.load(POLICY_DIR / rec["file"]), a.env, a.eval_episodes)
+        rets = fresh.get(role)
+        if rets is None:
+            rets = evaluate(NumpyActor.load(POLICY_DIR / rec["file"]), a.env, a.eval_episodes)
         rec |= {"return_mean": round(float(rets.mean()), 1), "return_std": round(float(rets.std()), 1),
                 "episodes": len(rets), "normalized_score": round(float(normalized_score(a.env, rets.mean())), 1),
                 "sac_env_steps": picks[role]["step"]}

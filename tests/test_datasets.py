@@ -228,3 +228,19 @@ def test_stale_files_are_told_apart(tiny_dataset, tmp_path):
     assert "not a readable HDF5 file" in stale_reason(tmp_path / "bad.hdf5", "hopper", "medium")
     p = run_cli(["-m", "datasets.build", "--env", "hopper", "--dataset", "medium", "--check", str(medium)], check=False)
     assert p.returncode == 3 and p.stdout.startswith("stale:")
+
+
+def test_expert_is_the_best_fresh_evaluation_of_the_top_logged_snapshots():
+    from datasets.ship import pick_expert
+
+    log = [{"step": s, "normalized": n, "return_mean": 10 * n} for s, n in
+           [(10, 50.0), (20, 90.0), (30, 80.0), (40, 85.0), (50, 20.0)]]
+    fresh = {20: 60.0, 30: 82.0, 40: 79.0}  # step 20's logged 90 was luck
+    seen = []
+
+    def score(step):
+        seen.append(step)
+        return np.full(30, fresh[step])
+
+    rec, rets = pick_expert(log, score, candidates=3)
+    assert sorted(seen) == [20, 30, 40] and rec["step"] == 30 and rets.mean() == 82.0
