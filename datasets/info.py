@@ -4,10 +4,12 @@
     python -m datasets.info --minari-id mujoco/hopper/medium-v0
     python -m datasets.info --manifest        # the shipped behaviour policies as a markdown table
     python -m datasets.info --table FILE ...  # built files as the README's markdown table
+    python -m datasets.info --plot-policies datasets/policies/sac_curves.png  # SAC curves, shipped roles marked
 """
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
@@ -69,13 +71,56 @@ def dataset_table(files: list[str]) -> str:
     return "\n".join(rows)
 
 
+def plot_policies(out: str) -> None:
+    """Each env's SAC evaluation curve (mean ± std of 10 stochastic episodes per snapshot, normalized)
+    from the shipped `sac_log.jsonl`, with the snapshots shipped as medium / expert / noisy marked."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .envs import POLICY_DIR, normalized_score
+
+    man = json.loads((POLICY_DIR / "manifest.json").read_text())["envs"]
+    envs = [e for e in man if (POLICY_DIR / e / "sac_log.jsonl").exists()]
+    fig, axes = plt.subplots(1, len(envs), figsize=(4 * len(envs), 3.2), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        log = [json.loads(l) for l in (POLICY_DIR / env / "sac_log.jsonl").read_text().splitlines()]
+        step = np.array([r["step"] for r in log])
+        mean = np.array([r["normalized"] for r in log])
+        std = np.array([normalized_score(env, r["return_mean"] + r["return_std"]) for r in log]) - mean
+        ax.plot(step, mean, color="0.3", lw=1)
+        ax.fill_between(step, mean - std, mean + std, color="0.3", alpha=0.15, lw=0)
+        for role, colour in (("medium", "tab:blue"), ("expert", "tab:red"), ("noisy", "tab:green")):
+            if role in man[env]:
+                r = man[env][role]
+                ax.scatter([r["step"]], [r["normalized_score"]], color=colour, zorder=3,
+                           label=f"{role} ({r['normalized_score']:.1f})")
+        ax.set_title(f"{env} (SAC)")
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    axes[0][0].set_ylabel("normalized score")
+    fig.tight_layout()
+    tmp = f"{out}.tmp.png"
+    fig.savefig(tmp, dpi=110)
+    Path(tmp).replace(out)
+    print(out)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", nargs="?")
     p.add_argument("--minari-id")
     p.add_argument("--manifest", action="store_true", help="print the shipped policies as a markdown table")
     p.add_argument("--table", nargs="+", metavar="FILE", help="print these built files as a markdown table")
+    p.add_argument("--plot-policies", metavar="PNG", help="plot the SAC runs' curves with the shipped roles")
     a = p.parse_args(argv)
+    if a.plot_policies:
+        plot_policies(a.plot_policies)
+        return
     if a.manifest:
         print(manifest_table())
         return

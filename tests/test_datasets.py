@@ -244,3 +244,11 @@ def test_expert_is_the_best_fresh_evaluation_of_the_top_logged_snapshots():
 
     rec, rets = pick_expert(log, score, candidates=3)
     assert sorted(seen) == [20, 30, 40] and rec["step"] == 30 and rets.mean() == 82.0
+
+
+def test_policy_curves_plot(tmp_path):
+    from datasets.info import plot_policies
+
+    out = tmp_path / "curves.png"
+    plot_policies(str(out))
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp*"))
