@@ -77,6 +77,7 @@ def plot_policies(out: str) -> None:
     import json
 
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -100,6 +101,7 @@ def plot_policies(out: str) -> None:
                            label=f"{role} ({r['normalized_score']:.1f})")
         ax.set_title(f"{env} (SAC)")
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     axes[0][0].set_ylabel("normalized score")

@@ -14,6 +14,7 @@ Each chosen policy is re-evaluated over `--eval-episodes` stochastic episodes fo
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import shutil
 from pathlib import Path
@@ -117,11 +118,17 @@ def main(argv=None):
     # the training log beside the policies: every snapshot's evaluation, for provenance
     shutil.copyfile(run / "log.jsonl", out_dir / "sac_log.jsonl")
     shutil.copyfile(run / "config.json", out_dir / "sac_config.json")
-    manifest["note"] = ("SAC behaviour policies (tanh-Gaussian 2x256, float16 weights); returns are of the "
-                        "stochastic policy, as the datasets sample it.")
-    tmp = man_path.with_name("manifest.json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
-    tmp.replace(man_path)
+    # only this env's entry is replaced, in the manifest as it is now (another env may have been shipped
+    # while this one was evaluating), under a lock
+    with open(POLICY_DIR / ".manifest.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        manifest = json.loads(man_path.read_text()) if man_path.exists() else {"envs": {}}
+        manifest["envs"][a.env] = entry
+        manifest["note"] = ("SAC behaviour policies (tanh-Gaussian 2x256, float16 weights); returns are of the "
+                            "stochastic policy, as the datasets sample it.")
+        tmp = man_path.with_name("manifest.json.tmp")
+        tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+        tmp.replace(man_path)
 
 
 if __name__ == "__main__":

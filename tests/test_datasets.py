@@ -252,3 +252,14 @@ def test_policy_curves_plot(tmp_path):
     out = tmp_path / "curves.png"
     plot_policies(str(out))
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp*"))
+
+
+def test_missing_behaviour_policy_is_one_clear_error(monkeypatch, tmp_path):
+    import datasets.build as b
+
+    man = b.load_manifest()
+    del man["envs"]["hopper"]["expert"]
+    monkeypatch.setattr(b, "load_manifest", lambda: man)
+    with pytest.raises(SystemExit, match="no .expert. behaviour policy for hopper .*python -m datasets.sac --env hopper"):
+        b.build("hopper", "expert", 100, 0, tmp_path / "x.hdf5", quiet=True)
+    assert not (tmp_path / "x.hdf5").exists()
