@@ -41,6 +41,9 @@ DEFAULT_SIZE = 1_000_000
 RECIPE_VERSION = {"random": 1, "medium": 1, "expert": 1, "medium-replay": 1, "medium-expert": 1,
                   "pure": 1, "eps-1": 2, "eps-3": 2, "gauss-1": 2, "gauss-3": 2}
 NOISY_MIX = {"brac": (0.2, 0.4, 0.4), "none": (0.0, 0.0, 1.0)}  # uniform random, pi_p, noisy pi_p
+# the shipped roles each kind rolls out (medium-replay: the replay snapshots)
+KIND_ROLES = {"random": [], "medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"]}
+KIND_ROLES |= {k: ["noisy"] for k in NOISY_KINDS}
 GAUSS_CLIP = 1.0 - 1e-3  # BRAC's GaussianRandomSoftPolicy clips 1e-3 inside the action bounds
 
 
@@ -110,6 +113,12 @@ def cut_last_episode(data: dict) -> dict:
     ends = np.flatnonzero(data["terminals"] | data["timeouts"])
     last = ends[-2] + 1 if len(ends) > 1 else len(data["rewards"])
     return {k: (v[:last] if isinstance(v, np.ndarray) else v) for k, v in data.items()}
+
+
+def complete_episode_returns(data: dict) -> np.ndarray:
+    """Returns of the complete episodes (the trailing cut one dropped, unless it is the only one)."""
+    closed = (data["terminals"] | data["timeouts"]).sum() > 1
+    return episode_returns(cut_last_episode(data) if closed else data)
 
 
 def episode_returns(data: dict) -> np.ndarray:
@@ -184,7 +193,7 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
             part = rollout(env, actor, count, rng, seed + 1_000_000 * j, desc=f"{env}-{kind} {name}", quiet=quiet,
                            **noise)
             parts.append(part)
-            r = episode_returns(cut_last_episode(part) if (part["terminals"] | part["timeouts"]).sum() > 1 else part)
+            r = complete_episode_returns(part)
             by_part[name] = {"transitions": count, "episodes": len(r), "return_mean": float(np.mean(r)),
                              "return_std": float(np.std(r))}
         data = concat(parts)
@@ -192,7 +201,7 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
                   "mix_fractions": "uniform random {}, pi_p {}, noisy pi_p {}".format(*NOISY_MIX[mix]),
                   "returns_by_part": json.dumps(by_part)}
 
-    rets = episode_returns(cut_last_episode(data)) if (data["terminals"] | data["timeouts"]).sum() > 1 else episode_returns(data)
+    rets = complete_episode_returns(data)
     attrs |= {"behaviour_policy": ";".join(policies) or "uniform random",
               "n_transitions": len(data["rewards"]), "n_episodes": int((data["terminals"] | data["timeouts"]).sum()),
               "behaviour_return_mean": float(np.mean(rets)), "behaviour_return_std": float(np.std(rets)),
@@ -228,9 +237,7 @@ def stale_reason(path: str | Path, env: str, kind: str, noisy_mix: str = "brac")
         if not used <= shipped:
             return "its replay snapshots are not the shipped ones"
         return None
-    roles = {"medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"]}.get(
-        kind, [] if kind == "random" else ["noisy"])
-    shipped = {f"{man[r]['file']}:{man[r]['sha256']}" for r in roles if r in man}
+    shipped = {f"{man[r]['file']}:{man[r]['sha256']}" for r in KIND_ROLES[kind] if r in man}
     if used != shipped:
         return f"it was rolled out from {sorted(used) or 'no policy'}, but the manifest now ships {sorted(shipped)}"
     return None

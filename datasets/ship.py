@@ -29,6 +29,7 @@ NOISY_RETURN = {"hopper": 1000.0, "halfcheetah": 4000.0, "walker2d": 1000.0, "an
 
 
 def choose(log: list[dict], env: str, roles: set[str]) -> dict[str, dict]:
+    """The medium and noisy snapshots from the run's log (expert: `pick_expert`)."""
     picks = {}
     if "medium" in roles:
         target = MEDIUM_TARGET[env]
@@ -37,8 +38,6 @@ def choose(log: list[dict], env: str, roles: set[str]) -> dict[str, dict]:
             raise SystemExit(f"error: no {env} snapshot is within 10 points of the medium level {target} yet "
                              f"(nearest: {gap:.1f} away); train longer before shipping medium or replay.")
         picks["medium"] = next(r for r in log if abs(r["normalized"] - target) <= gap + 1e-9)
-    if "expert" in roles:
-        picks["expert"] = max(log, key=lambda r: r["normalized"])
     if "noisy" in roles:
         picks["noisy"] = min(log, key=lambda r: abs(r["return_mean"] - NOISY_RETURN[env]))
     return picks

@@ -195,7 +195,8 @@ def test_noisy_kinds_are_bracs_mixture(tiny_dataset, tmp_path):
     assert parts["uniform random"]["return_mean"] < parts["pi_p"]["return_mean"]
     assert np.abs(actions[3 * TINY // 5:]).max() <= 1 - 1e-3 + 1e-7
     # pure is pi_p alone; --noisy-mix none gives the noisy policy alone, in a file tagged -nomix
-    assert list(json.loads(dict(h5py.File(tiny_dataset("hopper", "pure")).attrs)["returns_by_part"])) == ["noisy pi_p"]
+    with h5py.File(tiny_dataset("hopper", "pure")) as f:
+        assert list(json.loads(f.attrs["returns_by_part"])) == ["noisy pi_p"]
     p = run_cli(["-m", "datasets.build", "--env", "hopper", "--dataset", "eps-3", "--size", "300", "--noisy-mix",
                  "none", "--quiet"], env={"OFFRL_DATA_DIR": str(tmp_path)})
     path = p.stdout.strip().splitlines()[-1]
@@ -214,8 +215,7 @@ def test_stale_files_are_told_apart(tiny_dataset, tmp_path):
     assert "noisy mix is 'brac'" in stale_reason(path, "hopper", "eps-1", noisy_mix="none")
     with h5py.File(path, "a") as f:
         f.attrs["recipe_version"] = 1  # the single-policy eps-1 of builder version 1
-    assert "older recipe" not in (stale_reason(path, "hopper", "eps-1") or "") and \
-        "recipe 1 of 'eps-1'" in stale_reason(path, "hopper", "eps-1")
+    assert "built by recipe 1 of 'eps-1'; the builder is at 2" in stale_reason(path, "hopper", "eps-1")
     medium = tmp_path / "medium.hdf5"
     medium.write_bytes(tiny_dataset("hopper", "medium").read_bytes())
     assert stale_reason(medium, "hopper", "medium") is None
