@@ -138,8 +138,9 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
              "recipe_version": RECIPE_VERSION[kind]}
     policies = []
 
-    def actor_for(role):
-        entry = policy_entry(env, role)
+    def actor_for(role: str | dict):
+        """The shipped policy of a role (or a manifest entry: a replay snapshot), its sha256 checked."""
+        entry = policy_entry(env, role) if isinstance(role, str) else role
         path = POLICY_DIR / entry["file"]
         if sha256(path) != entry["sha256"]:
             raise SystemExit(f"error: {path} does not match its sha256 in the manifest; restore it from git.")
@@ -170,12 +171,7 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
             count = int(round(hi * scale)) - int(round(lo * scale))
             if count <= 0:
                 continue
-            entry = {"file": snap["file"], "sha256": snap["sha256"]}
-            path = POLICY_DIR / entry["file"]
-            if sha256(path) != entry["sha256"]:
-                raise SystemExit(f"error: {path} does not match its sha256 in the manifest; restore it from git.")
-            policies.append(f"{entry['file']}:{entry['sha256']}")
-            parts.append(rollout(env, NumpyActor.load(path), count, rng, seed + 10_000 * (j + 1),
+            parts.append(rollout(env, actor_for(snap), count, rng, seed + 10_000 * (j + 1),
                                  desc=f"{env}-replay {snap['step']}", quiet=quiet))
         data = concat(parts)
         attrs["replay_rebuilt"] = ("rebuilt by rolling out the SAC run's saved snapshots in the proportions "
