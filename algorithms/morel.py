@@ -254,8 +254,6 @@ def fit_dynamics(model: DynamicsEnsemble, optimizer, obs, actions, targets, batc
                  progress: FitProgress, device, checkpoint=None, checkpoint_every: int = 0):
     """MSE in normalised target space; each model draws its own permutation every epoch (remainder dropped).
     Starts at epoch `progress.epochs` (a resumed fit) and calls `checkpoint()` every `checkpoint_every` epochs."""
-    import time
-
     from tqdm import tqdm
 
     model.set_normalisers(obs, actions, targets)

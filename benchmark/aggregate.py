@@ -16,8 +16,10 @@ import argparse
 import csv
 import json
 import shutil
+import functools
 import statistics
 import sys
+import tomllib
 from collections import defaultdict
 from pathlib import Path
 
@@ -27,13 +29,17 @@ GOLDEN = REPO / "tests" / "golden"
 PUBLISHED = REPO / "benchmark" / "published.toml"
 
 
+@functools.cache
+def published_table() -> dict:
+    """benchmark/published.toml, read once per process."""
+    return tomllib.loads(PUBLISHED.read_text())
+
+
 def published(algo: str, task: str) -> str:
     """The published scores of benchmark/published.toml for one row: "67.6 (DT paper) · 65.1 (CORL)", or ""."""
-    import tomllib
-
     from datasets.envs import ENVS, normalized_score
 
-    entries = tomllib.loads(PUBLISHED.read_text()).get(algo, {}).get(task, {})
+    entries = published_table().get(algo, {}).get(task, {})
     cells = []
     for source, value in entries.items():
         if isinstance(value, dict):  # a raw return: normalized with our references, the raw figure beside it
