@@ -711,6 +711,7 @@ def train(args, run: Run, device: torch.device, modules: dict, update, act, batc
                disable=not sys.stderr.isatty() and os.environ.get("OFFRL_PROGRESS") != "1")
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     t_last = time.perf_counter()
+    plain = (step, train_s)  # without a terminal (a log file) a plain line per log step stands in for the bar
     while step < args.total_steps:
         losses = update(step)
         step += 1
@@ -718,7 +719,14 @@ def train(args, run: Run, device: torch.device, modules: dict, update, act, batc
         if step % args.log_every == 0 or step == args.total_steps:
             check_finite(step, losses)
             run.log(step, {f"train/{k}": v for k, v in losses.items()})
-            bar.set_postfix({k: f"{float(v.detach()):.4g}" for k, v in list(losses.items())[:3]})
+            shown = {k: f"{float(v.detach()):.4g}" for k, v in list(losses.items())[:3]}
+            bar.set_postfix(shown)
+            if bar.disable:
+                seconds = train_s + time.perf_counter() - t_last
+                rate = (step - plain[0]) / max(seconds - plain[1], 1e-9)
+                print(f"step {step}/{args.total_steps}: {rate:.1f} upd/s, " +
+                      ", ".join(f"{k} {v}" for k, v in shown.items()), flush=True)
+                plain = (step, seconds)
         is_eval = args.eval_episodes > 0 and ((args.eval_every and step % args.eval_every == 0) or step == args.total_steps)
         is_ckpt = step % args.checkpoint_every == 0 and step < args.total_steps
         if is_eval or is_ckpt:

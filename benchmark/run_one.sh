@@ -8,7 +8,9 @@ logs="${OFFRL_RUN_DIR:-runs}/logs"
 mkdir -p "$logs"
 rm -f "$logs/$name.failed"  # a run that is still going is neither done nor failed
 start=$(date +%s)
-OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 bash -c "$cmd" > "$logs/$name.log" 2>&1
+# appended: a resumed run (every run gets --resume) keeps the log of its earlier sittings
+echo "== $(date -u '+%Y-%m-%d %H:%M:%S UTC') $cmd" >> "$logs/$name.log"
+OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 bash -c "$cmd" >> "$logs/$name.log" 2>&1
 rc=$?
 secs=$(( $(date +%s) - start ))
 if [ $rc -eq 0 ]; then

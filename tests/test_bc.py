@@ -72,6 +72,9 @@ def test_cli_writes_the_documented_files(tiny_dataset, tmp_path):
     assert summary["final_normalized_score"] == evals[-1]["eval/normalized_score"]
     assert summary["best_normalized_score"] == max(m["eval/normalized_score"] for m in evals)
     assert summary["updates_per_s"] > 0 and json.loads(out.stdout.strip().splitlines()[-1]) == summary
+    progress = [l for l in out.stdout.splitlines() if l.startswith("step ") and "upd/s" in l]  # no terminal: plain lines
+    assert [l.split(":")[0] for l in progress] == ["step 100/300", "step 200/300", "step 300/300"]
+    assert all("loss " in l for l in progress)
     state = torch.load(d / "checkpoint.pt", weights_only=True)
     assert state["step"] == 300 and "policy" in state and "optimizer" in state
     assert not list(d.glob("*.tmp")), "no temporary file is left"
