@@ -261,7 +261,7 @@ def fit_dynamics(model: DynamicsEnsemble, optimizer, obs, actions, targets, batc
     y = (targets - model.out_shift) / (model.out_scale + 1e-8)
     per_epoch = len(x) // batch
     bar = tqdm(total=epochs * per_epoch, initial=progress.epochs * per_epoch, unit="batch", desc="dynamics fit",
-               mininterval=2.0)
+               mininterval=2.0, disable=not sys.stderr.isatty() and os.environ.get("OFFRL_PROGRESS") != "1")
     loss = torch.zeros(())
     while progress.epochs < epochs:
         t0 = time.perf_counter()
@@ -275,6 +275,9 @@ def fit_dynamics(model: DynamicsEnsemble, optimizer, obs, actions, targets, batc
             bar.update(1)
         bar.set_postfix(loss=f"{loss.item() / model.n:.4g}")
         progress.epochs, progress.seconds = progress.epochs + 1, progress.seconds + time.perf_counter() - t0
+        if bar.disable:  # a log file: a plain line per epoch instead of the bar
+            print(f"dynamics fit epoch {progress.epochs}/{epochs}: loss {loss.item() / model.n:.4g}, "
+                  f"{time.perf_counter() - t0:.0f} s/epoch", flush=True)
         if checkpoint and checkpoint_every and progress.epochs % checkpoint_every == 0 and progress.epochs < epochs:
             checkpoint()
     bar.close()
