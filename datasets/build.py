@@ -33,6 +33,7 @@ import numpy as np
 
 from .envs import ENVS, MAZE_KINDS, NOISY_KINDS, POLICY_DIR, check_env, check_kind, data_dir, make_env, normalized_score
 from .policy import NumpyActor, sha256
+from .progress import progress
 
 BUILDER_VERSION = "2"
 DEFAULT_SIZE = 1_000_000
@@ -73,8 +74,6 @@ def default_path(env: str, kind: str, size: int | None, seed: int, noisy_mix: st
 def rollout(env_name: str, actor: NumpyActor | None, n: int, rng: np.random.Generator, seed: int,
             eps: float = 0.0, gauss: float = 0.0, desc: str = "", quiet: bool = False) -> dict:
     """n transitions from one env; the last step is flagged as a timeout if its episode is cut."""
-    from tqdm import tqdm
-
     env = make_env(env_name)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     out = {"observations": np.empty((n, obs_dim), np.float32), "actions": np.empty((n, act_dim), np.float32),
@@ -82,7 +81,7 @@ def rollout(env_name: str, actor: NumpyActor | None, n: int, rng: np.random.Gene
            "terminals": np.zeros(n, bool), "timeouts": np.zeros(n, bool)}
     episode = 0
     obs, _ = env.reset(seed=seed)
-    for i in tqdm(range(n), desc=desc or env_name, unit="step", mininterval=1.0, disable=quiet, file=sys.stderr):
+    for i in progress(n, desc or env_name, quiet):
         if actor is None:
             act = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:

@@ -28,6 +28,8 @@ from collections import deque
 
 import numpy as np
 
+from .progress import progress
+
 MAZE_IDS = {"pointmaze-umaze": "PointMaze_UMaze-v3", "pointmaze-medium": "PointMaze_Medium-v3",
             "pointmaze-large": "PointMaze_Large-v3"}
 P_GAIN, D_GAIN, ACTION_NOISE = 10.0, -1.0, 0.5
@@ -172,15 +174,13 @@ TRANSITION_KEYS = ("observations", "actions", "rewards", "next_observations", "t
 
 def rollout_maze2d(name: str, n: int, rng: np.random.Generator, seed: int, quiet: bool = False) -> dict:
     """D4RL's maze2d recipe: the noisy controller, a new random goal whenever it reaches one."""
-    from tqdm import tqdm
-
     env = make_maze_env(name, continuing_task=True, reset_target=True)
     maze, limit = Maze.of_env(env), env.spec.max_episode_steps
     ctrl = WaypointController(maze, 1)
     out = {k: [] for k in TRANSITION_KEYS}
     obs, episode, t = flat_obs(env.reset(seed=seed)[0]), 0, 0
     ctrl.reset(0, obs[:2], obs[4:6])
-    for _ in tqdm(range(n), desc=f"{name}-maze2d", unit="step", disable=quiet, mininterval=2):
+    for _ in progress(n, f"{name}-maze2d", quiet):
         action = np.clip(ctrl(obs[None])[0] + ACTION_NOISE * rng.standard_normal(2), -1, 1)
         o, r, term, trunc, _ = env.step(action)
         t += 1
@@ -204,8 +204,6 @@ def rollout_task(name: str, start, goal, episodes: int, rng: np.random.Generator
     """`episodes` episodes side by side from `start` cell to `goal` cell, each ending when within 0.45 of the
     goal (terminal) or at the time limit (timeout). `policy` maps (n, 6) observations to (n, 2) actions
     (default: the controller); `noise` is the std of the Gaussian noise added to its actions."""
-    from tqdm import tqdm
-
     envs = [make_maze_env(name) for _ in range(episodes)]
     maze, limit = Maze.of_env(envs[0]), envs[0].spec.max_episode_steps
     maze.check_cell(start), maze.check_cell(goal)
@@ -217,7 +215,7 @@ def rollout_task(name: str, start, goal, episodes: int, rng: np.random.Generator
     policy = policy or ctrl
     steps = [[] for _ in range(episodes)]
     alive = np.ones(episodes, bool)
-    for t in tqdm(range(limit), desc=desc, disable=quiet, mininterval=2):
+    for t in progress(limit, desc, quiet):
         live = np.flatnonzero(alive)
         if not len(live):
             break

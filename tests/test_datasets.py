@@ -305,3 +305,15 @@ def test_missing_behaviour_policy_is_one_clear_error(monkeypatch, tmp_path):
     with pytest.raises(SystemExit, match="no .expert. behaviour policy for hopper .*python -m datasets.sac --env hopper"):
         b.build("hopper", "expert", 100, 0, tmp_path / "x.hdf5", quiet=True)
     assert not (tmp_path / "x.hdf5").exists()
+
+
+def test_build_progress_in_a_log_is_a_plain_line_per_tenth(capsys, monkeypatch):
+    """Without a terminal (a benchmark log) the builders' progress is ten plain lines, not bar frames."""
+    from datasets.progress import progress
+
+    monkeypatch.delenv("OFFRL_PROGRESS", raising=False)
+    assert list(progress(30, "hopper-pure")) == list(range(30))
+    lines = capsys.readouterr().err.splitlines()
+    assert [l.split(",")[0] for l in lines] == [f"hopper-pure: {k}/30 steps" for k in range(3, 31, 3)]
+    assert "\r" not in "".join(lines) and list(progress(5, "quiet", quiet=True)) == list(range(5))
+    assert capsys.readouterr().err == ""
