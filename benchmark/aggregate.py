@@ -67,11 +67,36 @@ def collect(preset: dict, run_dir: Path) -> tuple[dict, list[str]]:
     return results, missing
 
 
+def in_progress(preset: dict, run_dir: Path) -> list[str]:
+    """Table rows for the preset's started but unfinished runs (a run directory without summary.json): how far
+    each got and its evaluations so far, so a multi-sitting benchmark can be reported before it ends."""
+    rows = []
+    for name, _, done in runs(preset, run_dir):
+        dirs = sorted(d for d in run_dir.glob(f"{name}__*") if (d / "metrics.jsonl").exists())
+        if done or not dirs:
+            continue
+        d = dirs[-1]
+        metrics = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines() if l.strip()]
+        total = json.loads((d / "config.json").read_text()).get("total_steps") if (d / "config.json").exists() else None
+        evals = [(m["step"], m["eval/normalized_score"]) for m in metrics if "eval/normalized_score" in m]
+        step = metrics[-1]["step"] if metrics else 0
+        hours = metrics[-1]["wall_s"] / 3600 if metrics else 0.0
+        last = f"{evals[-1][1]:.1f} at {evals[-1][0]:,}" if evals else "none yet"
+        best = f"{max(v for _, v in evals):.1f}" if evals else ""
+        rows.append(f"| {name} | {step:,} / {total:,} | {last} | {best} | {hours:.1f} |" if total else
+                    f"| {name} | {step:,} | {last} | {best} | {hours:.1f} |")
+    if not rows:
+        return []
+    return ["", "In progress (no summary yet; `--resume` continues them): steps done, the last and best "
+            "evaluation so far (normalized), hours of wall time so far.", "",
+            "| run | steps | last eval | best eval | hours |", "|---|---|---|---|---|", *rows]
+
+
 def mean_std(xs: list[float]) -> tuple[float, float]:
     return statistics.fmean(xs), (statistics.pstdev(xs) if len(xs) > 1 else 0.0)
 
 
-def table(preset_name: str, preset: dict, results: dict) -> str:
+def table(preset_name: str, preset: dict, results: dict, running: list[str] = ()) -> str:
     lines = [f"### Benchmark `{preset_name}`: {preset['description']}", "",
              "Normalized score (D4RL reference returns), mean ± std over seeds; final = last evaluation, "
              "best = best evaluation; updates/s is the median over seeds (training only, one CPU thread per run "
@@ -87,6 +112,7 @@ def table(preset_name: str, preset: dict, results: dict) -> str:
         lines.append(f"| {algo} | {task} | {final[0]:.1f} ± {final[1]:.1f} | {best[0]:.1f} ± {best[1]:.1f} | "
                      f"{len(rs)} | {steps:,} | {ups:,.1f} | {published(algo, task)} |")
     lines += common_budget(results)
+    lines += running
     return "\n".join(lines) + "\n"
 
 
@@ -207,7 +233,7 @@ def main(argv=None):
         sys.exit(check(a.preset, results))
     out = Path(a.out) if a.out else run_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
-    text = table(a.preset, preset, results)
+    text = table(a.preset, preset, results, in_progress(preset, run_dir))
     (out / "results.md").write_text(text)
     pngs = plots(results, out)
     n = sum(len(v) for v in results.values())

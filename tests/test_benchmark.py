@@ -118,6 +118,32 @@ def test_same_budget_table_compares_at_the_largest_step_every_algorithm_evaluate
     assert common_budget({("bc", "t"): [(summary, [(1, 1.0)])], ("cql", "t"): [(summary, [(2, 1.0)])]}) == []
 
 
+def test_unfinished_runs_are_listed_with_their_progress(tmp_path, monkeypatch):
+    """A run directory without summary.json (a run that continues in a later sitting) gets a row: steps done of
+    the total, the last and the best evaluation so far; a finished run and a run not started get none."""
+    import json as js
+
+    import benchmark.aggregate as agg
+
+    presets = tmp_path / "presets.toml"
+    presets.write_text('[t]\ndescription = "test"\ntasks = ["hopper-medium", "hopper-medium-replay"]\nseeds = [0, 1]\n'
+                       'common = []\n[t.algos]\ndt = ["--total-steps", "100000"]\n')
+    monkeypatch.setenv("OFFRL_PRESETS", str(presets))
+    runs = tmp_path / "runs"
+    started = runs / "dt__hopper-medium__s0__20261213-000000-1"
+    started.mkdir(parents=True)
+    (started / "config.json").write_text(js.dumps({"total_steps": 100000}))
+    lines = [{"step": 5000, "wall_s": 3600.0, "eval/normalized_score": 40.0}, {"step": 10000, "wall_s": 7200.0,
+             "eval/normalized_score": 30.0}, {"step": 11000, "wall_s": 7800.0, "train/action_loss": 0.2}]
+    (started / "metrics.jsonl").write_text("".join(js.dumps(l) + "\n" for l in lines))
+    finished = runs / "dt__hopper-medium__s1__20261213-000000-2"
+    finished.mkdir()
+    (finished / "metrics.jsonl").write_text("")
+    (finished / "summary.json").write_text("{}")
+    rows = [l for l in agg.in_progress(agg.load_preset("t"), runs) if l.startswith("| dt__")]
+    assert rows == ["| dt__hopper-medium__s0 | 11,000 / 100,000 | 30.0 at 10,000 | 40.0 | 2.2 |"]
+
+
 def slurm_available() -> str | None:
     if shutil.which("sbatch") is None:
         return "sbatch is not installed (.ci/run installs slurm-wlm with benchmark/local_slurm.sh)"
