@@ -50,12 +50,18 @@ Where this script departs from the official code, and says so here:
   - paths are not dropped below 5 steps nor kept to at least 4 (the code does both);
   - evaluation every `--eval-every` iterations on `--eval-episodes` seeded episodes (the code: 4 each
     iteration); the code keeps the best policy by real-env score, here the last one is the result.
+Not a departure, an option: the models get the sampled action clamped at +-100, as in the code, while the real env
+clips it to [-1, 1]; where the policy's mean leaves the data's action range the models extrapolate and the env
+does not (on hopper-medium at the D4RL config, by iteration 360 the mean was beyond +-1 on 10-48% of the data's
+states per action dimension, up to 4.6, as the real return fell from 2521 at iteration 180 to ~1200 while the
+model return rose). `--clip-model-actions` feeds the models the action the env would apply.
 Data convention: the model learns s' for every transition; terminals and timeouts end dataset paths
 (start states are the first state of each path); the pessimistic MDP terminates where the env would.
 
 Long fits resume: checkpoint.pt is written every `--fit-checkpoint-every` epochs of the dynamics fit (models,
 optimiser, epoch, RNG), so `--resume` continues an interrupted fit at its last saved epoch (the BRAC-style fit of
 1M transitions takes hours on a CPU); after the fit it holds the planner's state as in every script.
+`--dynamics-from RUN/checkpoint.pt` reuses another run's fitted models (planner variants on one fit).
 
 Speed: the 4 models are one batched ensemble (EnsembleLinear), and every model step advances all 200
 paths through all 4 models in one forward, which also yields the disagreement (no second pass); the
@@ -107,6 +113,12 @@ class Args:
     """beta of the paper's threshold rule"""
     halt_reward: str = "0"
     """reward added at the halting step: a number (code: 0), or 'paper' for r_min(D) - kappa"""
+    clip_model_actions: bool = False
+    """feed the models the sampled action clipped to the env's bounds [-1, 1], as the real env applies it (the
+    code feeds it clamped at +-100 only, so the models extrapolate where the policy's mean leaves the data's range)"""
+    dynamics_from: str | None = None
+    """checkpoint.pt of an earlier morel.py run on the same data: take its fitted models and skip the fit (the
+    threshold is recomputed with this run's options), so planner variants share one fit"""
     learn_reward: bool = False
     """fit a reward head on (s, a, s') instead of the known reward (not needed for hopper, walker2d, halfcheetah)"""
     velocity_scale: float = 0.02
@@ -284,6 +296,29 @@ def fit_dynamics(model: DynamicsEnsemble, optimizer, obs, actions, targets, batc
     return loss.detach() / model.n
 
 
+def load_fitted_dynamics(model: DynamicsEnsemble, path: str, obs, actions, targets):
+    """Load the models of another run's checkpoint.pt (written after its fit) into `model`; returns their fit loss
+    on this run's data, which also shows that the file's models were fitted to it (normalisers included)."""
+    try:
+        saved = torch.load(path, weights_only=True, map_location="cpu")
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"error: --dynamics-from {path}: cannot read it as a checkpoint ({e}).") from None
+    if "dynamics" not in saved or "fit_progress" in saved:
+        raise SystemExit(f"error: --dynamics-from {path} holds no finished fit (a morel.py checkpoint written after "
+                         "the dynamics fit has the key 'dynamics' and no 'fit_progress').")
+    try:
+        model.load_state_dict(saved["dynamics"])
+    except RuntimeError as e:
+        raise SystemExit(f"error: --dynamics-from {path}: its models do not match this run's options ({e}).") from None
+    every = max(len(obs) // 100_000, 1)  # the loss on at most ~100k evenly spaced rows: a check, not a fit
+    with torch.no_grad():
+        x = (torch.cat([obs[::every], actions[::every]], -1) - model.in_shift) / (model.in_scale + 1e-8)
+        y = (targets[::every] - model.out_shift) / (model.out_scale + 1e-8)
+        per_model = torch.stack([((model.raw(x[i:i + 8192].expand(model.n, -1, -1)) - y[i:i + 8192]) ** 2).mean(-1).sum(-1)
+                                 for i in range(0, len(x), 8192)]).sum(0) / len(x)
+    return per_model.mean()
+
+
 def known_reward(env: str, obs, actions, next_obs, velocity_scale: float):
     """r(s, a, s') of the gymnasium MuJoCo v5 envs, from (velocity-scaled) observations. The env's forward reward
     is the x displacement over the step divided by its duration; the mean of the x velocities in s and s'
@@ -415,7 +450,7 @@ def model_rollouts(model: DynamicsEnsemble, policy: GaussianMLPPolicy, starts, a
     s = starts
     for t in range(H):
         a = (policy(s) + policy.log_std.exp() * torch.randn_like(actions[:, 0])).clamp(-100, 100)
-        pred, pred_r = model(s, a)
+        pred, pred_r = model(s, a.clamp(-1.0, 1.0) if args.clip_model_actions else a)
         s_next = pred[owner, torch.arange(P)].clamp(-100, 100)
         r = pred_r[owner, torch.arange(P)] if pred_r is not None else known_reward(env, s, a, s_next, args.velocity_scale)
         halt = disagreement(pred) > model.threshold
@@ -511,10 +546,13 @@ def main(args: Args) -> dict:
             (run.dir / "metrics.jsonl").unlink(missing_ok=True)  # nothing is logged before the fit ends
             print(f"resumed the dynamics fit of {run.dir} after epoch {fit_state['fit_progress'].epochs}", file=sys.stderr)
         targets = next_obs - obs if not args.learn_reward else torch.cat([next_obs - obs, rewards[:, None]], -1)
-        fit_loss = fit_dynamics(model, fit_optimizer, obs, actions, targets, args.fit_batch, args.fit_epochs,
-                                fit_state["fit_progress"], device, lambda: run.save_checkpoint(0, fit_state, 0.0),
-                                args.fit_checkpoint_every)
-        fit_s = fit_state["fit_progress"].seconds
+        if args.dynamics_from:  # another run's fitted models: no fit here
+            fit_loss, fit_s = load_fitted_dynamics(model, args.dynamics_from, obs, actions, targets), 0.0
+        else:
+            fit_loss = fit_dynamics(model, fit_optimizer, obs, actions, targets, args.fit_batch, args.fit_epochs,
+                                    fit_state["fit_progress"], device, lambda: run.save_checkpoint(0, fit_state, 0.0),
+                                    args.fit_checkpoint_every)
+            fit_s = fit_state["fit_progress"].seconds
         with torch.no_grad():
             disc = torch.cat([disagreement(model(o, a)[0]) for o, a in zip(obs.split(8192), actions.split(8192))])
             model.threshold.copy_(threshold_from(disc, args.threshold_rule, args.pessimism_coef, args.beta))

@@ -211,3 +211,53 @@ def test_wall_time_counts_the_fit_once(tiny_dataset, tmp_path):
     rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
     fit, last = rows[0]["speed/model_fit_s"], rows[-1]["wall_s"]
     assert fit <= last < 2 * fit, (fit, last)  # counted twice, the run's wall time would be at least 2 x the fit's
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_clip_model_actions_feeds_the_models_the_action_the_env_applies(clip):
+    """A policy whose mean is 5 (beyond the env's [-1, 1]): the models see 5 (the code's +-100 clamp) or, with
+    --clip-model-actions, 1; the stored action (its log-prob drives the policy gradient) stays the sampled one."""
+    seen = []
+
+    class Recorder(torch.nn.Module):
+        n, threshold = 2, torch.tensor(float("inf"))
+
+        def forward(self, obs, actions):
+            seen.append(actions.clone())
+            s = obs + 0.0
+            s[..., 0] = 1.0
+            return torch.stack([s, s]), None
+
+    policy = morel.GaussianMLPPolicy(11, 3, 8, -20.0)
+    with torch.no_grad():
+        policy.net[-1].weight.zero_()
+        policy.net[-1].bias.fill_(5.0)
+    args = morel.Args(horizon=3, paths_per_model=1, velocity_scale=1.0, clip_model_actions=clip)
+    starts = torch.zeros(2, 11)
+    starts[:, 0] = 1.0
+    _, actions, *_ = morel.model_rollouts(Recorder(), policy, starts, args, "hopper", 0.0)
+    torch.testing.assert_close(torch.stack(seen).max(), torch.tensor(1.0 if clip else 5.0), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(actions.max(), torch.tensor(5.0), rtol=1e-4, atol=1e-4)
+
+
+def test_dynamics_from_reuses_another_runs_fit(tiny_dataset, tmp_path):
+    """A second run with --dynamics-from skips the fit, plans with the first run's models (the same weights and,
+    with the same options, the same threshold) and refuses a file that holds no finished fit."""
+    data = str(tiny_dataset("hopper", "pure"))
+    common = ["algorithms/morel.py", "--dataset-path", data, "--threads", "1", "--device", "cpu", "--fit-epochs", "2",
+              "--model-hidden", "32", "--horizon", "20", "--paths-per-model", "4", "--bc-epochs", "1",
+              "--total-steps", "1", "--eval-episodes", "0", "--save-model"]
+    run_cli([*common, "--run-dir", str(tmp_path / "a")])
+    (a,) = (tmp_path / "a").glob("morel__*")
+    run_cli([*common, "--run-dir", str(tmp_path / "b"), "--dynamics-from", str(a / "checkpoint.pt"),
+             "--clip-model-actions"])
+    (b,) = (tmp_path / "b").glob("morel__*")
+    first, second = (torch.load(d / "checkpoint.pt", weights_only=True)["dynamics"] for d in (a, b))
+    assert all(torch.equal(first[k], second[k]) for k in first)  # threshold included
+    row_a, row_b = (json.loads((d / "metrics.jsonl").read_text().splitlines()[0]) for d in (a, b))
+    assert row_b["speed/model_fit_s"] == 0.0 and row_b["train/threshold"] == row_a["train/threshold"]
+    assert row_b["train/dynamics_loss"] == pytest.approx(row_a["train/dynamics_loss"], rel=0.5)
+    mid_fit = torch.load(a / "checkpoint.pt", weights_only=True) | {"fit_progress": {"epochs": 1, "seconds": 1.0}}
+    torch.save(mid_fit, tmp_path / "mid.pt")
+    p = run_cli([*common, "--run-dir", str(tmp_path / "c"), "--dynamics-from", str(tmp_path / "mid.pt")], check=False)
+    assert p.returncode != 0 and "holds no finished fit" in p.stderr, p.stderr[-500:]
