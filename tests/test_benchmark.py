@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -243,3 +244,33 @@ def test_published_scores_name_known_scripts_and_tasks_and_normalize_raw_returns
     assert published("morel", "hopper-pure") == f"{expected:.1f} (MOReL paper, raw 3642)"
     assert published("dt", "hopper-medium") == "67.6 (DT paper) · 65.1 (CORL)"
     assert published("icq", "hopper-medium") == ""
+
+
+def test_every_preset_command_parses_with_its_scripts_options():
+    """Each run of every preset in benchmark/presets.toml parses with its script's Args (a misspelt or removed
+    option fails here, not hours into a benchmark)."""
+    import importlib.util
+    import tomllib
+
+    import tyro
+
+    from benchmark.grid import REPO as root
+    from benchmark.grid import runs
+
+    modules, checked = {}, set()
+    for name, preset in tomllib.loads((root / "benchmark" / "presets.toml").read_text()).items():
+        for _, argv, _ in runs(preset, Path("/nonexistent")):
+            script, flags = argv[0], tuple(argv[1:])
+            if (script, flags) in checked:
+                continue
+            checked.add((script, flags))
+            if script not in modules:
+                spec = importlib.util.spec_from_file_location(f"preset_check_{Path(script).stem}", root / script)
+                modules[script] = importlib.util.module_from_spec(spec)
+                sys.modules[spec.name] = modules[script]
+                spec.loader.exec_module(modules[script])
+            try:
+                tyro.cli(modules[script].Args, args=list(flags))
+            except SystemExit as e:
+                raise AssertionError(f"preset {name}: {script} {' '.join(flags)} does not parse") from e
+    assert len(checked) > 20
