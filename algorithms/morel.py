@@ -589,7 +589,7 @@ def main(args: Args) -> dict:
             baseline_opt.step()
         return {"model_return": path_rewards.sum(1).mean(), "halted_fraction": halted.float().mean(),
                 "path_length": alive.sum(1).float().mean(), "alpha": alpha, "kl": kl, "baseline_loss": baseline_loss,
-                "log_std": policy.log_std.mean()}
+                "log_std": policy.log_std.mean(), "actions_outside_bounds": (a.abs() > 1.0).float().mean()}
 
     # the shared evaluation standardises states as (s - mean) / std: mean 0, std 1 / scale gives the scaled state
     state_space = type("StateSpace", (), {"obs_mean": torch.zeros(obs_dim, device=device), "obs_std": 1.0 / scale})

@@ -14,7 +14,8 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-DIAGNOSTICS = ("train/q_data", "train/cql_gap", "train/alpha", "train/critic_loss")
+DIAGNOSTICS = ("train/q_data", "train/cql_gap", "train/alpha", "train/critic_loss",  # critics
+               "train/model_return", "train/halted_fraction", "train/path_length", "train/actions_outside_bounds")  # MOReL
 
 
 def read_runs(run_dir: Path) -> list[dict]:
@@ -74,10 +75,11 @@ def main(argv=None):
         ax.legend()
     fig.tight_layout()
     fig.savefig(out / "curves.png", dpi=110)
-    logged = [r for r in runs if any(k in row for row in r["rows"] for k in DIAGNOSTICS)]
+    keys = [k for k in DIAGNOSTICS if any(k in row for r in runs for row in r["rows"])]  # those the runs log
+    logged = [r for r in runs if any(k in row for row in r["rows"] for k in keys)]
     if logged:
-        fig, axes = plt.subplots(1, len(DIAGNOSTICS), figsize=(4.5 * len(DIAGNOSTICS), 3.6), squeeze=False)
-        for ax, key in zip(axes[0], DIAGNOSTICS):
+        fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.6), squeeze=False)
+        for ax, key in zip(axes[0], keys):
             for k, r in enumerate(logged):
                 x, y = series(r["rows"], key)
                 if x:

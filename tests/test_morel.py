@@ -134,6 +134,7 @@ def test_cli_runs_and_rejects_bad_options(tiny_dataset, tmp_path):
     (d,) = tmp_path.glob("morel__*")
     rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
     assert "train/threshold" in rows[0] and "train/halted_fraction" in rows[1] and "eval/normalized_score" in rows[-1]
+    assert 0.0 <= rows[1]["train/actions_outside_bounds"] <= 1.0
     config = json.loads((d / "config.json").read_text())
     assert config["pessimism_coef"] == 0.5 and config["fit_batch"] == 1000  # the BRAC-style config for `pure`
     for flag, value, message in [("--pessimism-coef", "0", "must be > 0"), ("--horizon", "0", "at least 1"),
