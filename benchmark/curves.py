@@ -11,7 +11,9 @@ so the same algorithm from two presets reads as two curves.
 Writes <out>/curves.png (one panel per task: score of each algorithm, seeds as thin lines, their mean thick),
 <out>/diagnostics.png (train/q_data, train/cql_gap, train/alpha, train/critic_loss, MOReL's planner metrics and
 eval/length_mean, of the runs that log them)
-and <out>/curves.md (the last and best evaluation of each run, the step it reached, finished or not).
+<out>/curves.md (the last and best evaluation of each run, the step it reached, finished or not)
+and <out>/evals.md (every evaluation of each run: return ± std, normalized score and episode length, a column
+group per return target for DT), the table an in-progress README quotes.
 """
 from __future__ import annotations
 
@@ -40,6 +42,28 @@ def read_runs(run_dir: Path, label: str = "") -> list[dict]:
 def series(rows: list[dict], key: str) -> tuple[list[int], list[float]]:
     pts = [(r["step"], r[key]) for r in rows if key in r]
     return [p[0] for p in pts], [p[1] for p in pts]
+
+
+def eval_table(run: dict) -> list[str]:
+    """Every evaluation of one run as markdown rows; DT's targets (`eval/normalized_score@3600` ...) each get columns."""
+    targets = sorted({k.split("@", 1)[1] for row in run["rows"] for k in row if k.startswith("eval/normalized_score@")},
+                     key=float, reverse=True)
+    groups = [f"@{t}" for t in targets] or [""]
+    head = ["step"] + [c + (f" (target {g[1:]})" if g else "") for g in groups for c in ("return ± std (normalized)", "episode length")]
+    lines = [f"{run['algo']}, {run['task']}, seed {run['seed']} ({run['dir']})", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in run["rows"]:
+        if not any(f"eval/normalized_score{g}" in row for g in groups):
+            continue
+        cells = [f"{row['step']:,}"]
+        for g in groups:
+            ret, std, score = (row.get(f"eval/{k}{g}") for k in ("return_mean", "return_std", "normalized_score"))
+            length = row.get(f"eval/length_mean{g}")
+            cells.append("" if ret is None else f"{ret:.0f}" + ("" if std is None else f" ± {std:.0f}") +
+                         ("" if score is None else f" ({score:.1f})"))
+            cells.append("" if length is None else f"{length:.0f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def main(argv=None):
@@ -105,8 +129,10 @@ def main(argv=None):
         fig.tight_layout()
         fig.savefig(out / "diagnostics.png", dpi=110)
     (out / "curves.md").write_text("\n".join(lines) + "\n")
+    (out / "evals.md").write_text("\n\n".join("\n".join(eval_table(r)) for r in runs) + "\n")
     print("\n".join(lines))
-    print(f"plots: {out / 'curves.png'}" + (f", {out / 'diagnostics.png'}" if logged else ""))
+    print(f"plots: {out / 'curves.png'}" + (f", {out / 'diagnostics.png'}" if logged else "") +
+          f"; every evaluation: {out / 'evals.md'}")
 
 
 if __name__ == "__main__":

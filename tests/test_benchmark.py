@@ -242,6 +242,27 @@ def test_curves_compares_run_directories_by_their_preset_name(tmp_path):
     assert "| morel (morel-d4rl-clip) | hopper-medium | 0 | 10 / 20 | 60.0 | 60.0 | no |" in table
 
 
+def test_curves_lists_every_evaluation_with_a_column_group_per_dt_target(tmp_path):
+    """evals.md: one row per evaluation (log-only rows skipped), return ± std (normalized) and length; DT's targets
+    each get their own columns, highest first, and its untargeted copy of the first target is not repeated."""
+    from benchmark import curves
+
+    d = tmp_path / "runs" / "dt__hopper-medium-replay__s0__x"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"algo": "dt", "env": "hopper", "dataset": "medium-replay", "seed": 0,
+                                               "total_steps": 100000}))
+    ev = {f"eval/{k}@{t}": v for t, base in ((3600, 600.0), (1800, 900.0))
+          for k, v in (("return_mean", base), ("return_std", 40.0), ("normalized_score", base / 30),
+                       ("length_mean", base / 3))}
+    rows = [{"step": 5000, "train/loss": 0.3}, {"step": 10000, **ev, "eval/normalized_score": 20.0}]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    curves.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")])
+    table = (tmp_path / "out" / "evals.md").read_text().splitlines()
+    assert table[2] == ("| step | return ± std (normalized) (target 3600) | episode length (target 3600) | "
+                        "return ± std (normalized) (target 1800) | episode length (target 1800) |")
+    assert table[4:] == ["| 10,000 | 600 ± 40 (20.0) | 200 | 900 ± 40 (30.0) | 300 |"]
+
+
 def test_published_scores_name_known_scripts_and_tasks_and_normalize_raw_returns():
     import tomllib
 
