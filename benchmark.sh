@@ -10,22 +10,24 @@
 #   ./benchmark.sh cpu --check            # compare with tests/golden/benchmark_cpu.csv, exit 1 on regressions
 #
 # Options: --workers N (local parallel runs, one torch thread each; default: number of cores)
-#          --run-dir DIR (default runs/benchmark/PRESET)   --only bc,cql   --slurm   --dry-run   --check
+#          --run-dir DIR (default runs/benchmark/PRESET)   --only bc,cql (algorithms)
+#          --tasks hopper-medium,... (some of the preset's tasks)   --slurm   --dry-run   --check
 # Running again skips runs that already have a summary.json, so an interrupted benchmark resumes.
 # A failed run is reported (its log is in RUN_DIR/logs/) and does not stop the others.
 set -uo pipefail
 cd "$(dirname "$0")"
 
-PRESET=""; WORKERS=$(nproc); RUN_DIR=""; ONLY=""; SLURM=0; DRY=0; CHECK=0
+PRESET=""; WORKERS=$(nproc); RUN_DIR=""; ONLY=""; TASKS=""; SLURM=0; DRY=0; CHECK=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --workers) WORKERS=$2; shift 2 ;;
     --run-dir) RUN_DIR=$2; shift 2 ;;
     --only) ONLY=$2; shift 2 ;;
+    --tasks) TASKS=$2; shift 2 ;;
     --slurm) SLURM=1; shift ;;
     --dry-run) DRY=1; shift ;;
     --check) CHECK=1; shift ;;
-    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "error: unknown option $1 (see --help)" >&2; exit 2 ;;
     *) PRESET=$1; shift ;;
   esac
@@ -38,8 +40,8 @@ if [ "$CHECK" = 1 ]; then
   exec $PY -m benchmark.aggregate "$PRESET" --run-dir "$RUN_DIR" --check
 fi
 
-COMMANDS=$($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY") || exit 2
-ALL=$($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY" --all | wc -l)
+COMMANDS=$($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY" --tasks "$TASKS") || exit 2
+ALL=$($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY" --tasks "$TASKS" --all | wc -l)
 TODO=$(printf '%s' "$COMMANDS" | grep -c . || true)
 echo "preset $PRESET: $ALL runs, $((ALL - TODO)) already done, $TODO to run -> $RUN_DIR"
 if [ "$DRY" = 1 ]; then
@@ -59,7 +61,7 @@ while IFS=$'\t' read -r env kind size; do
     out="${OFFRL_DATA_DIR:-datasets/data}/offrl-$env-$kind-s0.hdf5"
     [ -f "$out" ] || { echo "building $out"; $PY -m datasets.build --env "$env" --dataset "$kind" --out "$out" >/dev/null || exit 1; }
   fi
-done < <($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --datasets)
+done < <($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --tasks "$TASKS" --datasets)
 
 START=$(date +%s)
 if [ "$TODO" -gt 0 ]; then

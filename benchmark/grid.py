@@ -1,6 +1,6 @@
 """Expand a benchmark preset (benchmark/presets.toml) into one shell command per run.
 
-    python -m benchmark.grid PRESET --run-dir DIR [--only bc,cql] [--all]
+    python -m benchmark.grid PRESET --run-dir DIR [--only bc,cql] [--tasks hopper-medium,...] [--all]
 
 Prints `name<TAB>command` lines for the runs still to do (those without a summary.json under DIR;
 --all prints every run). Algorithms whose script does not exist yet are skipped with a note.
@@ -34,10 +34,10 @@ def split_task(task: str) -> tuple[str, str]:
     return "-".join(parts[:n]), "-".join(parts[n:])
 
 
-def runs(preset: dict, run_dir: Path, only: set[str] | None = None):
+def runs(preset: dict, run_dir: Path, only: set[str] | None = None, tasks: set[str] | None = None):
     """(name, argv, done) for every algorithm x task x seed of the preset (`seeds_by_algo` overrides `seeds`,
-    `tasks_by_algo` overrides `tasks`). Every run gets --resume: an interrupted run continues from its last
-    checkpoint."""
+    `tasks_by_algo` overrides `tasks`), or of the algorithms in `only` and the tasks in `tasks`. Every run gets
+    --resume: an interrupted run continues from its last checkpoint."""
     for algo, flags in preset["algos"].items():
         if only and algo not in only:
             continue
@@ -45,6 +45,8 @@ def runs(preset: dict, run_dir: Path, only: set[str] | None = None):
             print(f"note: algorithms/{algo}.py does not exist yet; skipped", file=sys.stderr)
             continue
         for task in preset.get("tasks_by_algo", {}).get(algo, preset["tasks"]):
+            if tasks and task not in tasks:
+                continue
             env, dataset = split_task(task)
             for seed in preset.get("seeds_by_algo", {}).get(algo, preset["seeds"]):
                 name = f"{algo}__{task}__s{seed}"
@@ -58,20 +60,25 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("preset")
     p.add_argument("--run-dir", required=True)
-    p.add_argument("--only", default="")
+    p.add_argument("--only", default="", help="comma-separated algorithms (default: all of the preset's)")
+    p.add_argument("--tasks", default="", help="comma-separated tasks of the preset (default: all), e.g. hopper-medium")
     p.add_argument("--all", action="store_true", help="also the runs that already have a summary.json")
     p.add_argument("--datasets", action="store_true", help="print env, kind, size of the datasets the preset needs")
     a = p.parse_args(argv)
     only = set(filter(None, a.only.split(","))) or None
     preset = load_preset(a.preset)
+    tasks = set(filter(None, a.tasks.split(","))) or None
+    known = set(preset["tasks"]) | {t for ts in preset.get("tasks_by_algo", {}).values() for t in ts}
+    if tasks and tasks - known:
+        raise SystemExit(f"error: preset '{a.preset}' has no task {', '.join(sorted(tasks - known))}; "
+                         f"its tasks: {', '.join(sorted(known))}.")
     if a.datasets:  # the (env, kind) pairs the runs need, for building them before the runs start
-        tasks = set(preset["tasks"]) | {t for ts in preset.get("tasks_by_algo", {}).values() for t in ts}
-        for task in sorted(tasks):
+        for task in sorted(tasks or known):
             env, kind = split_task(task)
             env = env if env.startswith("pointmaze") else env.split("-")[0]  # a multi-agent task uses its env's data
             print(f"{env}\t{kind}\t{preset.get('dataset_size', '')}")
         return
-    for name, cmd, done in runs(preset, Path(a.run_dir), only):
+    for name, cmd, done in runs(preset, Path(a.run_dir), only, tasks):
         if a.all or not done:
             print(f"{name}\tpython {shlex.join(cmd)}")
 

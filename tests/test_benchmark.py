@@ -43,6 +43,15 @@ def test_dry_run_prints_every_command(tmp_path):
     assert not any(tmp_path.iterdir()), "a dry run writes nothing"
 
 
+def test_tasks_option_picks_some_of_a_presets_tasks_and_names_the_valid_ones(tmp_path):
+    """--tasks runs only the named tasks (with --only: one algorithm on one task); an unknown task lists the preset's."""
+    p = bench("dt", "--only", "dt", "--tasks", "hopper-medium", "--run-dir", str(tmp_path), "--dry-run")
+    cmds = p.stdout.strip().splitlines()[1:]
+    assert p.returncode == 0 and len(cmds) == 1 and "--env hopper --dataset medium --seed 0" in cmds[0], p.stdout
+    p = bench("dt", "--tasks", "hopper-mediun", "--run-dir", str(tmp_path), "--dry-run")
+    assert p.returncode == 2 and "no task hopper-mediun; its tasks: hopper-medium, hopper-medium-replay" in p.stderr
+
+
 def test_smoke_runs_every_script_and_reports_each(smoke_local):
     run_dir, out = smoke_local
     done = summaries(run_dir)
@@ -261,6 +270,31 @@ def test_curves_lists_every_evaluation_with_a_column_group_per_dt_target(tmp_pat
     assert table[2] == ("| step | return ± std (normalized) (target 3600) | episode length (target 3600) | "
                         "return ± std (normalized) (target 1800) | episode length (target 1800) |")
     assert table[4:] == ["| 10,000 | 600 ± 40 (20.0) | 200 | 900 ± 40 (30.0) | 300 |"]
+
+
+def test_progress_lists_unfinished_runs_with_their_resume_step_pace_and_command(tmp_path, capsys):
+    """benchmark.progress: the checkpoint step is the last multiple of --checkpoint-every at or below the last
+    logged step (0 without checkpoint.pt), the pace is steps per hour of logged wall time, and the preset's
+    runs without a directory are listed as not started."""
+    from benchmark import progress
+
+    for name, has_checkpoint in [("dt__hopper-medium-replay__s0__x", True), ("bc__hopper-medium__s1__x", False)]:
+        d = tmp_path / "dt" / "runs" / name
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"total_steps": 100000, "checkpoint_every": 5000}))
+        rows = [{"step": 1000, "wall_s": 100.0}, {"step": 10000, "wall_s": 1000.0, "eval/normalized_score": 20.0},
+                {"step": 12000, "wall_s": 1900.0}]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        if has_checkpoint:
+            (d / "checkpoint.pt").write_bytes(b"")
+    (tmp_path / "morel-check").mkdir()  # a results folder that is no preset and has no runs: left out
+    progress.main([str(tmp_path)])
+    out = capsys.readouterr().out
+    # 11,000 steps in 1,800 s = 22,000 steps/h; 90,000 steps left from the checkpoint at 10,000: 4.1 h
+    assert "| dt | dt__hopper-medium-replay__s0 | 12,000 / 100,000 | 10,000 | 20.0 (10,000) | 22,000 | 4.1 | now |" in out
+    assert "| dt | bc__hopper-medium__s1 | 12,000 / 100,000 | 0 | 20.0 (10,000) | 22,000 | 4.5 | now |" in out
+    assert f"./benchmark.sh dt --only dt --tasks hopper-medium-replay --workers 1 --run-dir {tmp_path / 'dt' / 'runs'}" in out
+    assert "dt: 6 not started (" in out and "dt__hopper-medium__s0" in out and "bc__hopper-medium__s0" in out
 
 
 def test_published_scores_name_known_scripts_and_tasks_and_normalize_raw_returns():
