@@ -27,7 +27,7 @@ while [ $# -gt 0 ]; do
     --slurm) SLURM=1; shift ;;
     --dry-run) DRY=1; shift ;;
     --check) CHECK=1; shift ;;
-    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,/^set /p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
     -*) echo "error: unknown option $1 (see --help)" >&2; exit 2 ;;
     *) PRESET=$1; shift ;;
   esac
@@ -61,7 +61,7 @@ while IFS=$'\t' read -r env kind size; do
     out="${OFFRL_DATA_DIR:-datasets/data}/offrl-$env-$kind-s0.hdf5"
     [ -f "$out" ] || { echo "building $out"; $PY -m datasets.build --env "$env" --dataset "$kind" --out "$out" >/dev/null || exit 1; }
   fi
-done < <($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --tasks "$TASKS" --datasets)
+done < <($PY -m benchmark.grid "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY" --tasks "$TASKS" --datasets)
 
 START=$(date +%s)
 if [ "$TODO" -gt 0 ]; then

@@ -68,10 +68,11 @@ def main(argv=None):
     only = set(filter(None, a.only.split(","))) or None
     preset = load_preset(a.preset)
     tasks = set(filter(None, a.tasks.split(","))) or None
-    known = set(preset["tasks"]) | {t for ts in preset.get("tasks_by_algo", {}).values() for t in ts}
+    known = {t for algo in preset["algos"] if not only or algo in only  # the tasks of the algorithms selected
+             for t in preset.get("tasks_by_algo", {}).get(algo, preset["tasks"])}
     if tasks and tasks - known:
-        raise SystemExit(f"error: preset '{a.preset}' has no task {', '.join(sorted(tasks - known))}; "
-                         f"its tasks: {', '.join(sorted(known))}.")
+        raise SystemExit(f"error: preset '{a.preset}' has no task {', '.join(sorted(tasks - known))}"
+                         f"{' for ' + ', '.join(sorted(only)) if only else ''}; its tasks: {', '.join(sorted(known))}.")
     if a.datasets:  # the (env, kind) pairs the runs need, for building them before the runs start
         for task in sorted(tasks or known):
             env, kind = split_task(task)

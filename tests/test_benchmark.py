@@ -50,6 +50,8 @@ def test_tasks_option_picks_some_of_a_presets_tasks_and_names_the_valid_ones(tmp
     assert p.returncode == 0 and len(cmds) == 1 and "--env hopper --dataset medium --seed 0" in cmds[0], p.stdout
     p = bench("dt", "--tasks", "hopper-mediun", "--run-dir", str(tmp_path), "--dry-run")
     assert p.returncode == 2 and "no task hopper-mediun; its tasks: hopper-medium, hopper-medium-replay" in p.stderr
+    p = bench("smoke", "--only", "bc", "--tasks", "pointmaze-medium-crossing", "--run-dir", str(tmp_path), "--dry-run")
+    assert p.returncode == 2 and "no task pointmaze-medium-crossing for bc; its tasks: hopper-medium" in p.stderr  # gti's only
 
 
 def test_smoke_runs_every_script_and_reports_each(smoke_local):
@@ -272,29 +274,53 @@ def test_curves_lists_every_evaluation_with_a_column_group_per_dt_target(tmp_pat
     assert table[4:] == ["| 10,000 | 600 ± 40 (20.0) | 200 | 900 ± 40 (30.0) | 300 |"]
 
 
-def test_progress_lists_unfinished_runs_with_their_resume_step_pace_and_command(tmp_path, capsys):
-    """benchmark.progress: the checkpoint step is the last multiple of --checkpoint-every at or below the last
-    logged step (0 without checkpoint.pt), the pace is steps per hour of logged wall time, and the preset's
-    runs without a directory are listed as not started."""
+def test_progress_reads_checkpoints_and_tells_running_stopped_and_fitting_runs_apart(tmp_path, capsys, monkeypatch):
+    """benchmark.progress: the resume step is checkpoint.pt's own (not the last logged step: a run killed during an
+    evaluation logged past its checkpoint), a MOReL fit checkpoint shows the fit's epochs, a run without a
+    checkpoint restarts, a live process running a run gets no command, and the preset's runs without a directory
+    are listed as not started."""
+    import time
+
+    import torch
+
     from benchmark import progress
 
-    for name, has_checkpoint in [("dt__hopper-medium-replay__s0__x", True), ("bc__hopper-medium__s1__x", False)]:
-        d = tmp_path / "dt" / "runs" / name
+    (tmp_path / "presets.toml").write_text('[long]\ntasks = ["hopper-medium", "hopper-medium-replay"]\nseeds = [0, 1]\n'
+                                           '[long.algos]\ndt = []\nmorel = []\n')
+    monkeypatch.setenv("OFFRL_PRESETS", str(tmp_path / "presets.toml"))
+    runs = tmp_path / "results" / "long" / "runs"
+    rows = [{"step": 1000, "wall_s": 100.0}, {"step": 10000, "wall_s": 1000.0, "eval/normalized_score": 20.0},
+            {"step": 12000, "wall_s": 1900.0}]
+    for name, env_dataset, checkpoint, metrics in [
+            ("dt__hopper-medium-replay__s0__x", ("hopper", "medium-replay"), {"step": 10000}, rows),
+            ("dt__hopper-medium__s1__x", ("hopper", "medium"), None, rows),
+            ("morel__hopper-medium__s0__x", ("hopper", "medium"), {"step": 0, "fit_progress": {"epochs": 5, "seconds": 600.0}}, [])]:
+        d = runs / name
         d.mkdir(parents=True)
-        (d / "config.json").write_text(json.dumps({"total_steps": 100000, "checkpoint_every": 5000}))
-        rows = [{"step": 1000, "wall_s": 100.0}, {"step": 10000, "wall_s": 1000.0, "eval/normalized_score": 20.0},
-                {"step": 12000, "wall_s": 1900.0}]
-        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-        if has_checkpoint:
-            (d / "checkpoint.pt").write_bytes(b"")
-    (tmp_path / "morel-check").mkdir()  # a results folder that is no preset and has no runs: left out
-    progress.main([str(tmp_path)])
+        (d / "config.json").write_text(json.dumps({"algo": name.split("__")[0], "env": env_dataset[0], "dataset": env_dataset[1],
+                                                   "seed": int(name.split("__")[2][1:]), "total_steps": 100000}))
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in metrics) + '{"step": 12500, "wal')
+        if checkpoint:
+            torch.save(checkpoint, d / "checkpoint.pt")
+    old = time.time() - 2 * 3600
+    for f in (runs / "dt__hopper-medium-replay__s0__x").iterdir():
+        os.utime(f, (old, old))
+    # a live process with dt.py's arguments for the medium run, started from the results folder with a relative --run-dir
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "algorithms/dt.py", "--env", "hopper",
+                             "--dataset", "medium", "--seed", "1", "--run-dir", "long/runs"], cwd=tmp_path / "results")
+    try:
+        progress.main([str(tmp_path / "results")])
+    finally:
+        live.kill()
     out = capsys.readouterr().out
     # 11,000 steps in 1,800 s = 22,000 steps/h; 90,000 steps left from the checkpoint at 10,000: 4.1 h
-    assert "| dt | dt__hopper-medium-replay__s0 | 12,000 / 100,000 | 10,000 | 20.0 (10,000) | 22,000 | 4.1 | now |" in out
-    assert "| dt | bc__hopper-medium__s1 | 12,000 / 100,000 | 0 | 20.0 (10,000) | 22,000 | 4.5 | now |" in out
-    assert f"./benchmark.sh dt --only dt --tasks hopper-medium-replay --workers 1 --run-dir {tmp_path / 'dt' / 'runs'}" in out
-    assert "dt: 6 not started (" in out and "dt__hopper-medium__s0" in out and "bc__hopper-medium__s0" in out
+    assert ("| long | dt__hopper-medium-replay__s0 | 12,000 / 100,000 | 10,000 | 20.0 (10,000) | 22,000 | 4.1 | "
+            "stopped, last written 2.0 h ago |") in out
+    assert "| long | dt__hopper-medium__s1 | 12,000 / 100,000 | no checkpoint: restarts in a new run dir | 20.0 (10,000) | 22,000 |  | running |" in out
+    assert "| long | morel__hopper-medium__s0 | 0 / 100,000 | dynamics fit, 5 epochs done (120 s each) |  |  |  |" in out
+    assert f"./benchmark.sh long --only dt --tasks hopper-medium-replay --workers 1 --run-dir {runs}" in out
+    assert "--only dt --tasks hopper-medium --workers" not in out, "no second process for a run that is running"
+    assert "long: 5 not started (dt__hopper-medium__s0, dt__hopper-medium-replay__s1, morel__hopper-medium__s1, " in out
 
 
 def test_published_scores_name_known_scripts_and_tasks_and_normalize_raw_returns():
