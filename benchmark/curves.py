@@ -59,8 +59,8 @@ def eval_table(run: dict) -> list[str]:
         for g in groups:
             ret, std, score = (row.get(f"eval/{k}{g}") for k in ("return_mean", "return_std", "normalized_score"))
             length = row.get(f"eval/length_mean{g}")
-            cells.append("" if ret is None else f"{ret:.0f}" + ("" if std is None else f" ± {std:.0f}") +
-                         ("" if score is None else f" ({score:.1f})"))
+            cells.append(("" if ret is None else f"{ret:.0f}" + ("" if std is None else f" ± {std:.0f}") + " ") +
+                         ("" if score is None else f"({score:.1f})"))
             cells.append("" if length is None else f"{length:.0f}")
         lines.append("| " + " | ".join(cells) + " |")
     return lines

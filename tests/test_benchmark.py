@@ -233,6 +233,8 @@ def test_curves_reads_unfinished_runs_and_plots_them(tmp_path):
     table = (tmp_path / "out" / "curves.md").read_text()
     assert "| cql | walker2d-medium-replay | 0 | 2,000 / 4,000 | 5.0 | 5.0 | no |" in table
     assert "| bc | walker2d-medium-replay | 0 | 2,000 / 4,000 | 30.0 | 30.0 | yes |" in table
+    evals = (tmp_path / "out" / "evals.md").read_text()
+    assert "| 1,000 | (20.0) |  |\n| 2,000 | (30.0) |  |" in evals and "| 2,000 | (5.0) |  |" in evals
     assert (tmp_path / "out" / "curves.png").exists() and (tmp_path / "out" / "diagnostics.png").exists()
 
 
