@@ -31,7 +31,10 @@ Where this script departs from the official code, and says so here:
     plus `--halt-reward` (code 0) and the path ends there as terminal (value 0 after it). The code's
     truncation also ends it, but then marks every path non-terminal whenever pessimism is on
     (model_based_npg.py:165 compares T with the already-cut length), so GAE bootstraps with the last
-    value even where the hopper fell: not copied. The paper's r_min(D) - kappa: `--halt-reward paper`;
+    value even where the hopper fell: not copied. The paper's P-MDP (`--halt-reward paper`): HALT is an
+    absorbing state whose reward r_min(D) - kappa recurs at every step to the horizon, so halting at step t
+    adds that reward's discounted sum over the H-1-t steps left (on hopper-medium, r_min - 50 = -49.4: -31,200
+    for a halt at step 0 of 1000, -7,700 at step 830; the code adds 0 once);
   - the paper's threshold mu_d + beta sigma_d (over the dataset's disc): `--threshold-rule paper --beta`;
   - no action repeat: this project's data is collected at the env's own control rate, where the BRAC-style
     config's data and rollouts repeat each action twice (collect_dataset.py --act_repeat 2), so its 500 model
@@ -120,7 +123,8 @@ class Args:
     beta: float = 1.0
     """beta of the paper's threshold rule"""
     halt_reward: str = "0"
-    """reward added at the halting step: a number (code: 0), or 'paper' for r_min(D) - kappa"""
+    """reward added once at the halting step: a number (code: 0); or 'paper', the paper's absorbing HALT state, whose
+    reward r_min(D) - kappa recurs at every step left to the horizon (added at the halting step, discounted)"""
     clip_model_actions: bool = False
     """feed the models the sampled action clipped to the env's bounds [-1, 1], as the real env applies it (the
     code feeds it clamped at +-100 only, so the models extrapolate where the policy's mean leaves the data's range)"""
@@ -441,13 +445,23 @@ class Baseline(nn.Module):
         return self.net(self.features(obs, t)).squeeze(-1)
 
 
+def halt_rewards(value: float, absorbing: bool, horizon: int, gamma: float) -> torch.Tensor:
+    """What a path earns for halting at step t, t = 0 .. H-1. The code: `value` once. The paper's P-MDP: HALT is
+    absorbing with reward `value` at every step, so halting at t adds its discounted stay until the horizon,
+    value * sum_{k=1}^{H-1-t} gamma^k = value * gamma (1 - gamma^(H-1-t)) / (1 - gamma)."""
+    if not absorbing:
+        return torch.full((horizon,), value)
+    left = torch.arange(horizon - 1, -1, -1, dtype=torch.float64)  # steps after t up to the horizon: H-1-t
+    return (value * gamma * (1 - gamma ** left) / (1 - gamma)).float()
+
+
 @torch.no_grad()
-def model_rollouts(model: DynamicsEnsemble, policy: GaussianMLPPolicy, starts, args: Args, env: str, halt_reward: float):
+def model_rollouts(model: DynamicsEnsemble, policy: GaussianMLPPolicy, starts, args: Args, env: str, halt_reward):
     """All paths side by side: path p lives in model p // paths_per_model, and every step runs all models on all
     paths in one forward, which gives the disagreement too. A path ends at the first step whose next state is
     unhealthy, or whose (s, a) the models disagree on beyond the threshold (HALT: that step is kept, with
-    halt_reward added). Returns obs (P, H, D), actions (P, H, A), rewards (P, H), alive (P, H), terminal (P,),
-    halted (P,)."""
+    halt_reward[t] added, see halt_rewards). Returns obs (P, H, D), actions (P, H, A), rewards (P, H), alive (P, H),
+    terminal (P,), halted (P,)."""
     n, P, H = model.n, len(starts), args.horizon
     owner = torch.arange(P, device=starts.device) // args.paths_per_model
     obs = torch.zeros(P, H, starts.shape[1], device=starts.device)
@@ -464,7 +478,7 @@ def model_rollouts(model: DynamicsEnsemble, policy: GaussianMLPPolicy, starts, a
         halt = disagreement(pred) > model.threshold
         done = known_termination(env, s_next, args.velocity_scale)
         obs[:, t], actions[:, t], alive[:, t] = s, a, live
-        rewards[:, t] = torch.where(live, r + torch.where(halt, halt_reward, 0.0), 0.0)
+        rewards[:, t] = torch.where(live, r + torch.where(halt, halt_reward[t], 0.0), 0.0)
         halted |= live & halt
         terminal |= live & (halt | done)
         live = live & ~(halt | done)
@@ -530,9 +544,10 @@ def main(args: Args) -> dict:
     ends = np.flatnonzero(data["terminals"] | data["timeouts"])
     starts = obs[np.r_[0, ends[ends + 1 < len(obs)] + 1]]  # the first state of every dataset path
     try:
-        halt_reward = float(rewards.min() - KAPPA[env]) if args.halt_reward == "paper" else float(args.halt_reward)
+        halt_value = float(rewards.min() - KAPPA[env]) if args.halt_reward == "paper" else float(args.halt_reward)
     except ValueError:
         raise SystemExit(f"error: --halt-reward '{args.halt_reward}' is neither a number nor 'paper'.") from None
+    halt_reward = halt_rewards(halt_value, args.halt_reward == "paper", args.horizon, args.gamma).to(device)
 
     model = DynamicsEnsemble(obs_dim, act_dim, args.n_models, args.model_hidden, args.learn_reward).to(device)
     policy = GaussianMLPPolicy(obs_dim, act_dim, args.policy_hidden, args.init_log_std).to(device)

@@ -63,12 +63,19 @@ def test_halt_keeps_the_step_adds_the_halt_reward_and_ends_the_path():
     args = morel.Args(horizon=10, paths_per_model=1, velocity_scale=1.0)
     starts = torch.zeros(2, 11)
     starts[:, 0] = 1.0
-    obs, actions, rewards, alive, terminal, halted = morel.model_rollouts(clock, policy, starts, args, "hopper", -7.0)
+    once = morel.halt_rewards(-7.0, False, args.horizon, args.gamma)
+    obs, actions, rewards, alive, terminal, halted = morel.model_rollouts(clock, policy, starts, args, "hopper", once)
     # disc at step t is t (one dim differs by s_3 = t): the first t with t > 2.5 is 3; steps 0..3 are kept
     assert alive.sum(1).tolist() == [4, 4] and halted.all() and terminal.all()
     r_known = morel.known_reward("hopper", obs[:, 3], actions[:, 3], obs[:, 3], 1.0)
     torch.testing.assert_close(rewards[:, 3], r_known - 7.0, rtol=1e-4, atol=1e-4)
     assert (rewards[:, 4:] == 0).all()
+    # the paper's absorbing HALT: its reward again at each of the 6 steps left after step 3, discounted
+    absorbing = morel.halt_rewards(-7.0, True, args.horizon, args.gamma)
+    _, _, rewards_paper, *_ = morel.model_rollouts(clock, policy, starts, args, "hopper", absorbing)
+    stay = sum(-7.0 * args.gamma ** k for k in range(1, 7))
+    torch.testing.assert_close(rewards_paper[:, 3], r_known + stay, rtol=1e-4, atol=1e-4)
+    assert absorbing[-1] == 0.0 and torch.allclose(absorbing[0], torch.tensor(sum(-7.0 * args.gamma ** k for k in range(1, 10))))
 
 
 @pytest.mark.parametrize("env, tolerance", [("hopper", 0.01), ("walker2d", 0.02), ("halfcheetah", 0.5)])
@@ -236,7 +243,8 @@ def test_clip_model_actions_feeds_the_models_the_action_the_env_applies(clip):
     args = morel.Args(horizon=3, paths_per_model=1, velocity_scale=1.0, clip_model_actions=clip)
     starts = torch.zeros(2, 11)
     starts[:, 0] = 1.0
-    _, actions, *_ = morel.model_rollouts(Recorder(), policy, starts, args, "hopper", 0.0)
+    _, actions, *_ = morel.model_rollouts(Recorder(), policy, starts, args, "hopper",
+                                          morel.halt_rewards(0.0, False, args.horizon, args.gamma))
     torch.testing.assert_close(torch.stack(seen).max(), torch.tensor(1.0 if clip else 5.0), rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(actions.max(), torch.tensor(5.0), rtol=1e-4, atol=1e-4)
 
