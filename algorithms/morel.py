@@ -43,7 +43,8 @@ Where this script departs from the official code, and says so here:
     matters: the policy is free to fall right after it, and does. At the D4RL config (the code's 700 steps
     without repeat, kept here) the real episodes of hopper-medium shrank to ~680-720 steps of 1000 after
     iteration 210 as the real return fell from its peak while the model return rose (benchmark.morel_probe);
-    `--horizon 1000` is the check;
+    with `--horizon 1000` on the same fitted models the last policy scores 65.5 normalized instead of 35.4
+    (benchmark/results/morel-d4rl-h1000/);
   - the reward is the v5 env's from observations (forward velocity as the mean of the x velocities in s
     and s', healthy reward, control cost) where the code's hopper file uses the velocity in s; on this
     project's data (medium-replay) it is within 0.0012 (hopper) and 0.0054 (walker2d) of the recorded reward
