@@ -158,3 +158,22 @@ def test_cli_runs_logs_every_target_and_rejects_bad_targets(tiny_dataset, tmp_pa
     assert p.returncode != 0 and "must be positive" in p.stderr
     p = run_cli([*common[:-4], "--context-len", "5000", "--run-dir", str(tmp_path / "bad")], check=False)
     assert p.returncode != 0 and "longer than every trajectory" in p.stderr
+
+
+def test_heldout_tool_compares_the_run_on_its_file_and_another(tiny_dataset, tmp_path):
+    """benchmark.dt_heldout: on the training file itself as the "held-out" file the two losses are equal (the same
+    segments, restandardised with the same statistics); on another build seed's file they differ."""
+    from benchmark import dt_heldout
+
+    train, other = tiny_dataset("hopper", "medium", seed=0), tiny_dataset("hopper", "medium", seed=1)
+    run_cli(["algorithms/dt.py", "--dataset-path", str(train), "--threads", "1", "--device", "cpu", "--batch-size",
+             "8", "--context-len", "5", "--n-layer", "1", "--embed-dim", "32", "--total-steps", "6", "--eval-episodes",
+             "0", "--save-model", "--run-dir", str(tmp_path)])
+    (run,) = tmp_path.glob("dt__*")
+    (same,) = dt_heldout.main([str(run), "--heldout-file", str(train), "--batches", "3"])
+    assert same["step"] == 6 and same["source"] == "tree" and same["train_loss"] > 0
+    assert same["heldout_loss"] == pytest.approx(same["train_loss"], rel=1e-6)
+    (row,) = dt_heldout.main([str(run), "--heldout-file", str(other), "--batches", "3"])
+    assert row["train_loss"] == same["train_loss"] and row["heldout_loss"] != pytest.approx(row["train_loss"], rel=1e-3)
+    with pytest.raises(SystemExit, match="no config.json"):
+        dt_heldout.main([str(tmp_path)])
