@@ -16,7 +16,7 @@ is shown beside it.
 
 Found with it (issue #11): on hopper-medium-replay the held-out loss stops improving at about 40k steps (0.120,
 0.119 from there to 80k) while the training loss keeps falling (0.070 to 0.051): the model memorises its file
-from then on, but its held-out action error does not grow, so a worse fit to the behaviour data does not explain
+from then on, but its held-out action error does not grow. So a worse fit to the behaviour data does not explain
 the fall in score after 60k.
 """
 from __future__ import annotations
