@@ -77,7 +77,9 @@ optimiser, epoch, RNG), so `--resume` continues an interrupted fit at its last s
 Speed: the 4 models are one batched ensemble (EnsembleLinear), and every model step advances all 200
 paths through all 4 models in one forward, which also yields the disagreement (no second pass); the
 reward and termination are vectorised in torch; the NPG's log-probs and Fisher-vector products run on
-all samples in one batch.
+all samples in one batch. The Fisher-vector product is written in closed form (fisher_vector_product: one
+forward-mode and one reverse pass through the policy), the same matrix as the code's double backward of the
+mean KL up to float rounding, at about half its cost: at horizon 1000 the CG step was 70% of an iteration.
 
     python algorithms/morel.py --env hopper --dataset pure
 """
@@ -390,6 +392,40 @@ def mean_kl(policy: GaussianMLPPolicy, obs, old_mean, old_log_std):
     return kl.sum(-1).mean()
 
 
+@torch.no_grad()
+def fisher_vector_product(policy: GaussianMLPPolicy, obs, damping: float):
+    """v -> (F + damping I) v, F the Hessian of mean_kl at the current parameters (mjrl differentiates the KL twice),
+    here in closed form: at theta = theta_old the KL's Hessian is the Fisher of the Gaussian,
+        F = blockdiag( 1/N sum_s J_s^T diag(1 / sigma^2) J_s ,  2 I )   (J_s: the mean's Jacobian; 2 I: log-std),
+    so F v is one forward-mode pass through the tanh MLP (J v) and one reverse pass (J^T u), written out layer by
+    layer: the same matrix as the double backward up to float rounding, at half its cost and without its graph."""
+    linears = [m for m in policy.net if isinstance(m, nn.Linear)]
+    inputs, slopes = [obs], []  # each linear layer's input, and tanh' = 1 - tanh^2 after each hidden layer
+    for layer in linears[:-1]:
+        hidden = torch.tanh(layer(inputs[-1]))
+        inputs.append(hidden)
+        slopes.append(1.0 - hidden * hidden)
+    inv_var_over_n = torch.exp(-2.0 * policy.log_std) / len(obs)
+    sizes = [p.numel() for p in policy.parameters()]  # log_std first, then the net's (weight, bias) pairs
+
+    def product(v):
+        v_log_std, *v_net = v.split(sizes)
+        tangent = None  # J v
+        for i, layer in enumerate(linears):
+            out = torch.addmm(v_net[2 * i + 1], inputs[i], v_net[2 * i].view_as(layer.weight).T)
+            if tangent is not None:
+                out = out.addmm_(tangent, layer.weight.T)
+            tangent = out * slopes[i] if i < len(slopes) else out
+        grad_out, grads = tangent * inv_var_over_n, []  # u = diag(1 / sigma^2) J v / N, then J^T u
+        for i in reversed(range(len(linears))):
+            grads = [grad_out.T @ inputs[i], grad_out.sum(0)] + grads
+            if i:
+                grad_out = (grad_out @ linears[i].weight) * slopes[i - 1]
+        return torch.cat([2.0 * v_log_std, *(g.reshape(-1) for g in grads)]) + damping * v
+
+    return product
+
+
 def gae(rewards, values, alive, terminal, gamma: float, lam: float):
     """Generalised advantage estimation on paths (P, H); `alive[p, t]` marks real steps. After a path's last real
     step the value is 0 where it terminated or halted (`terminal[p]`) and its last value where the horizon cut it
@@ -497,14 +533,7 @@ def npg_step(policy: GaussianMLPPolicy, obs, actions, advantages, args: Args):
     g = torch.cat([v.reshape(-1) for v in torch.autograd.grad(surrogate, params)])
     with torch.no_grad():
         old_mean, old_log_std = policy.net(obs), policy.log_std.detach().clone()
-    kl_grad = torch.autograd.grad(mean_kl(policy, obs, old_mean, old_log_std), params, create_graph=True)
-    flat_kl_grad = torch.cat([v.reshape(-1) for v in kl_grad])
-
-    def fisher_vector(v):
-        hv = torch.autograd.grad(flat_kl_grad @ v, params, retain_graph=True)
-        return torch.cat([h.reshape(-1) for h in hv]).detach() + args.cg_damping * v
-
-    x = conjugate_gradient(fisher_vector, g.detach(), args.cg_iters)
+    x = conjugate_gradient(fisher_vector_product(policy, obs, args.cg_damping), g.detach(), args.cg_iters)
     alpha = torch.sqrt((args.step_size / (g @ x + 1e-10)).abs())
     with torch.no_grad():
         offset = 0

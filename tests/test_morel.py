@@ -120,6 +120,28 @@ def test_conjugate_gradient_solves_a_small_spd_system():
     torch.testing.assert_close(x, torch.linalg.solve(A, b))
 
 
+def test_fisher_vector_product_is_the_hessian_of_the_mean_kl():
+    """The closed-form F v equals the double backward of mean_kl (mjrl's way) at the current parameters, for the
+    log-std block and every layer's weights and biases, with the damping added."""
+    torch.manual_seed(0)
+    policy = morel.GaussianMLPPolicy(5, 3, 16, -0.25)
+    with torch.no_grad():
+        policy.net[-1].weight.normal_()  # undo the 0.01 init scale so every block of F is far from zero
+        policy.log_std.copy_(torch.tensor([-0.5, 0.0, 0.3]))
+    obs = torch.randn(300, 5, dtype=torch.float64)
+    policy.double()
+    params = list(policy.parameters())
+    with torch.no_grad():
+        old_mean, old_log_std = policy.net(obs), policy.log_std.clone()
+    kl_grad = torch.autograd.grad(morel.mean_kl(policy, obs, old_mean, old_log_std), params, create_graph=True)
+    flat = torch.cat([g.reshape(-1) for g in kl_grad])
+    product = morel.fisher_vector_product(policy, obs, damping=1e-2)
+    for seed in range(3):
+        v = torch.randn(len(flat), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        by_autograd = torch.cat([h.reshape(-1) for h in torch.autograd.grad(flat @ v, params, retain_graph=True)])
+        torch.testing.assert_close(product(v), by_autograd + 1e-2 * v)
+
+
 def test_npg_step_moves_the_policy_by_the_normalised_step_size():
     """alpha = sqrt(delta / g^T (F + damping)^-1 g) makes the quadratic model of the KL 1/2 alpha^2 x^T F x = delta / 2
     less what the damping takes: the realised KL is within 15% of delta / 2, and not above it (measured: 0.93)."""
