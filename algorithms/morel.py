@@ -78,8 +78,10 @@ Speed: the 4 models are one batched ensemble (EnsembleLinear), and every model s
 paths through all 4 models in one forward, which also yields the disagreement (no second pass); the
 reward and termination are vectorised in torch; the NPG's log-probs and Fisher-vector products run on
 all samples in one batch. The Fisher-vector product is written in closed form (fisher_vector_product: one
-forward-mode and one reverse pass through the policy), the same matrix as the code's double backward of the
-mean KL up to float rounding, at about half its cost: at horizon 1000 the CG step was 70% of an iteration.
+forward-mode and one reverse pass through the policy, into buffers allocated once per step), the same matrix
+as the code's double backward of the mean KL up to float rounding. At horizon 1000 (168k samples, one
+thread, the other core busy) that took the NPG step from 59 s to 13 s and the iteration from 82 s to 34 s;
+the rollouts (17 s, compute-bound in the ensemble's matmuls) are now the larger part.
 
     python algorithms/morel.py --env hopper --dataset pure
 """
@@ -398,29 +400,34 @@ def fisher_vector_product(policy: GaussianMLPPolicy, obs, damping: float):
     here in closed form: at theta = theta_old the KL's Hessian is the Fisher of the Gaussian,
         F = blockdiag( 1/N sum_s J_s^T diag(1 / sigma^2) J_s ,  2 I )   (J_s: the mean's Jacobian; 2 I: log-std),
     so F v is one forward-mode pass through the tanh MLP (J v) and one reverse pass (J^T u), written out layer by
-    layer: the same matrix as the double backward up to float rounding, at half its cost and without its graph."""
+    layer: the same matrix as the double backward up to float rounding. The (N, width) work buffers are allocated
+    once for all the CG iterations, and each layer's input is kept transposed for the weight-gradient products."""
     linears = [m for m in policy.net if isinstance(m, nn.Linear)]
     inputs, slopes = [obs], []  # each linear layer's input, and tanh' = 1 - tanh^2 after each hidden layer
     for layer in linears[:-1]:
         hidden = torch.tanh(layer(inputs[-1]))
         inputs.append(hidden)
         slopes.append(1.0 - hidden * hidden)
+    inputs_t = [x.T.contiguous() for x in inputs]  # (width, N): a row-major operand for sum_s x_s^T u_s
+    forward_buf = [obs.new_empty(len(obs), layer.out_features) for layer in linears]
+    backward_buf = [obs.new_empty(len(obs), layer.in_features) for layer in linears[1:]]
     inv_var_over_n = torch.exp(-2.0 * policy.log_std) / len(obs)
     sizes = [p.numel() for p in policy.parameters()]  # log_std first, then the net's (weight, bias) pairs
 
+    @torch.no_grad()
     def product(v):
         v_log_std, *v_net = v.split(sizes)
-        tangent = None  # J v
+        tangent = None  # J v, layer by layer
         for i, layer in enumerate(linears):
-            out = torch.addmm(v_net[2 * i + 1], inputs[i], v_net[2 * i].view_as(layer.weight).T)
+            out = torch.mm(inputs[i], v_net[2 * i].view_as(layer.weight).T, out=forward_buf[i]).add_(v_net[2 * i + 1])
             if tangent is not None:
-                out = out.addmm_(tangent, layer.weight.T)
-            tangent = out * slopes[i] if i < len(slopes) else out
-        grad_out, grads = tangent * inv_var_over_n, []  # u = diag(1 / sigma^2) J v / N, then J^T u
+                out.addmm_(tangent, layer.weight.T)
+            tangent = out.mul_(slopes[i]) if i < len(slopes) else out
+        grad_out, grads = tangent.mul_(inv_var_over_n), []  # u = diag(1 / sigma^2) J v / N, then J^T u
         for i in reversed(range(len(linears))):
-            grads = [grad_out.T @ inputs[i], grad_out.sum(0)] + grads
+            grads = [(inputs_t[i] @ grad_out).T, grad_out.sum(0)] + grads
             if i:
-                grad_out = (grad_out @ linears[i].weight) * slopes[i - 1]
+                grad_out = torch.mm(grad_out, linears[i].weight, out=backward_buf[i - 1]).mul_(slopes[i - 1])
         return torch.cat([2.0 * v_log_std, *(g.reshape(-1) for g in grads)]) + damping * v
 
     return product
