@@ -310,5 +310,27 @@ def test_probe_replays_the_evaluation_and_reports_lengths(tiny_dataset, tmp_path
     assert np.mean([r["return"] for r in rows]) == pytest.approx(last["eval/return_mean"], rel=1e-5)
     assert np.mean([r["length"] for r in rows]) == last["eval/length_mean"]
     assert all(r["ended"] in ("fell", "time limit") and r["relative_model_error"] > 0 for r in rows)
+    assert all(len(r[k]) == 4 for r in rows for k in ("open_loop_end", "closed_loop_end", "closed_loop_clipped_end"))
     with pytest.raises(SystemExit, match="no config.json"):
         morel_probe.main([str(tmp_path / "elsewhere.pt")])
+
+
+def test_probe_model_paths_end_where_the_predicted_state_turns_unhealthy():
+    """A handmade ensemble that lowers the hopper's height by 0.1 a step from 1.25: every model's path, open or closed
+    loop, ends at step 6 (height 0.65 < 0.7); with a threshold below every disagreement each path halts at step 0."""
+    from benchmark import morel_probe
+
+    model = morel.DynamicsEnsemble(11, 3, 4, 8, learn_reward=False)
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        model.out_shift.zero_()[0] = -0.1  # s' = s + (0, ..., 0) * scale + shift: z falls by 0.1
+    start = torch.zeros(11)
+    start[0] = 1.25
+    policy = morel.GaussianMLPPolicy(11, 3, 8, -0.25)
+    ends, halts = morel_probe.model_paths(model, "hopper", start, 1.0, actions=torch.zeros(50, 3))
+    assert ends == [6] * 4 and halts == [None] * 4
+    model.threshold.fill_(-1.0)
+    ends, halts = morel_probe.model_paths(model, "hopper", start, 1.0, policy=policy, horizon=50)
+    assert ends == [6] * 4 and halts == [0] * 4
