@@ -25,34 +25,42 @@ import argparse
 import json
 import os
 import subprocess
+import io
 import sys
-import tempfile
 from dataclasses import fields
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def checkpoints(run_dir: Path) -> list[tuple[str, Path]]:
-    """(label, file) for the run's checkpoint.pt in the tree and in every commit that changed it."""
+def checkpoints(run_dir: Path, repo: Path = REPO) -> list[tuple[str, object]]:
+    """(label, file or in-memory file) for the run's checkpoint.pt in the tree and in every commit of `repo` that
+    changed it (read with git show, nothing written to disk)."""
     found = [("tree", run_dir / "checkpoint.pt")] if (run_dir / "checkpoint.pt").exists() else []
     try:
-        rel = (run_dir / "checkpoint.pt").resolve().relative_to(REPO)
+        rel = (run_dir / "checkpoint.pt").resolve().relative_to(repo.resolve())
     except ValueError:  # a run outside the repository has no history here
         return found
-    revs = subprocess.run(["git", "log", "--format=%h", "--", str(rel)], cwd=REPO, capture_output=True, text=True,
-                          check=True).stdout.split()
-    tmp = Path(tempfile.mkdtemp(prefix="dt_heldout_"))
-    for rev in revs:
-        blob = subprocess.run(["git", "show", f"{rev}:{rel}"], cwd=REPO, capture_output=True)
+    log = subprocess.run(["git", "log", "--format=%h", "--", str(rel)], cwd=repo, capture_output=True, text=True)
+    if log.returncode != 0:
+        print(f"note: no git history read ({log.stderr.strip()}); only the checkpoint in the tree", file=sys.stderr)
+        return found
+    for rev in log.stdout.split():
+        blob = subprocess.run(["git", "show", f"{rev}:{rel}"], cwd=repo, capture_output=True)
         if blob.returncode == 0:  # a commit that deleted the file has no blob
-            path = tmp / f"{rev}.pt"
-            path.write_bytes(blob.stdout)
-            found.append((rev, path))
+            found.append((rev, io.BytesIO(blob.stdout)))
     return found
 
 
+def restandardise(heldout, train) -> None:
+    """Give the held-out segments the training file's state standardisation, as the run saw states."""
+    raw = heldout.obs * heldout.obs_std + heldout.obs_mean
+    heldout.obs = (raw - train.obs_mean) / train.obs_std
+    heldout.obs_mean, heldout.obs_std = train.obs_mean, train.obs_std
+
+
 def fixed_segments(segments, n_batches: int, batch_size: int, seed: int) -> list[tuple]:
+    """n_batches batches drawn as in training, from a fixed seed: the same segments for every checkpoint."""
     import torch
 
     torch.manual_seed(seed)
@@ -90,20 +98,25 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = dt.Args(**{f.name: config[f.name] for f in fields(dt.Args) if f.name in config})
     data_dir = Path(os.environ.get("OFFRL_DATA_DIR", REPO / "datasets" / "data"))
     built = lambda seed: data_dir / f"offrl-{args.env}-{args.dataset}-s{seed}.hdf5"
-    if config["minari_id"] and not (a.train_file and a.heldout_file):
+    if config.get("minari_id") and not (a.train_file and a.heldout_file):
         raise SystemExit("error: the run trained on a Minari dataset; pass --train-file and --heldout-file.")
-    files = {"train": a.train_file or Path(config["dataset_path"] or built(0)),
+    if config.get("dataset_path") and not a.heldout_file:
+        raise SystemExit(f"error: the run trained on --dataset-path {config['dataset_path']}; there is no built "
+                         f"file of its kind to hold out, so pass --heldout-file.")
+    files = {"train": a.train_file or Path(config.get("dataset_path") or built(0)),
              "heldout": a.heldout_file or built(a.heldout_seed)}
     for name, path in files.items():
-        if not path.exists():
-            seed = 0 if name == "train" else a.heldout_seed
-            raise SystemExit(f"error: {path} is missing; build it with python -m datasets.build --env {args.env} "
-                             f"--dataset {args.dataset} --seed {seed}, or pass --{name}-file.")
+        if path.exists():
+            continue
+        if (name == "train" and (a.train_file or config.get("dataset_path"))) or (name == "heldout" and a.heldout_file):
+            raise SystemExit(f"error: {path} does not exist.")
+        seed = 0 if name == "train" else a.heldout_seed
+        raise SystemExit(f"error: {path} is missing; build it with python -m datasets.build --env {args.env} "
+                         f"--dataset {args.dataset} --seed {seed}, or pass --{name}-file.")
     device = torch.device("cpu")
     train = dt.Segments(dt.load_hdf5(files["train"]), args, device)
     heldout = dt.Segments(dt.load_hdf5(files["heldout"]), args, device)
-    raw = heldout.obs * heldout.obs_std + heldout.obs_mean  # restandardise with the training file's statistics
-    heldout.obs = (raw - train.obs_mean) / train.obs_std
+    restandardise(heldout, train)
     batches = {name: fixed_segments(s, a.batches, args.batch_size, seed=123)
                for name, s in (("train", train), ("heldout", heldout))}
 
@@ -114,8 +127,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if "eval/normalized_score" in row:
             scores[row["step"]] = row["eval/normalized_score"]
     obs_dim, act_dim = train.obs.shape[1], train.actions.shape[1]
-    rows, seen = [], set()
-    for label, path in checkpoints(a.run_dir):
+    rows, seen, found = [], set(), checkpoints(a.run_dir)
+    if not found:
+        raise SystemExit(f"error: no checkpoint.pt in {a.run_dir} or in its git history; a dt.py run keeps one with "
+                         f"--save-model, and writes one every --checkpoint-every steps while it runs.")
+    for label, path in found:
         saved = torch.load(path, weights_only=True, map_location="cpu")
         if saved["step"] in seen:
             continue

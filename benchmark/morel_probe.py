@@ -4,10 +4,10 @@ Loads a morel.py checkpoint (the fitted ensemble and the policy at that iteratio
 in the real env as the script's evaluation does (same seeds, actions clipped to the env's bounds) and reports per
 episode: the return, the length, how it ended (fell = terminated, or the time limit), the first step whose
 (s, a) the models' disagreement would HALT, and the models' mean one-step error relative to the real state change.
-Then each model alone from the episode's real start state, open loop (fed the real episode's actions) and closed
-loop (the deterministic policy acting on the model's own state, the action fed to the models as the planner feeds
-it, and once more clipped to the env's bounds as the env applies it): the step at which its predicted state turns
-unhealthy (where a model path ends; compare with the real length) and the first step USAD would halt.
+Then each model alone from the episode's real start state, as a path of the pessimistic MDP: open loop (fed the
+real episode's actions) and closed loop (the deterministic policy acting on the model's own state, the action fed
+to the models as the planner feeds it, and once more clipped to the env's bounds as the env applies it): where the
+path ends, at an unhealthy predicted state (step count, compare with the real length) or at a HALT (0-based step).
 
     python -m benchmark.morel_probe benchmark/results/morel-d4rl-clip/runs/morel__hopper-medium__s0__*/checkpoint.pt
     git show REV:PATH/checkpoint.pt > /tmp/it200.pt
@@ -70,43 +70,49 @@ def probe(checkpoint: Path, config: dict, episodes: int) -> list[dict]:
         ends, halts = model_paths(model, env_name, path_states[0], v, actions=torch.stack(path_actions))
         closed_ends, closed_halts = model_paths(model, env_name, path_states[0], v, policy=policy,
                                                 horizon=config["horizon"], clip=config.get("clip_model_actions", False))
-        clipped_ends, _ = model_paths(model, env_name, path_states[0], v, policy=policy, horizon=config["horizon"],
-                                      clip=True)
-        rows.append({"iteration": saved["step"], "return": ret, "length": length, "ended": "fell" if fell else "time limit",
+        clipped_ends, clipped_halts = model_paths(model, env_name, path_states[0], v, policy=policy,
+                                                  horizon=config["horizon"], clip=True)
+        rows.append({"iteration": saved["step"], "return": ret, "length": length,
+                     "ended": "fell" if fell else "time limit",
                      "first_halt_step": first_halt, "relative_model_error": float(np.mean(errors)),
                      "open_loop_end": ends, "open_loop_halt": halts, "closed_loop_end": closed_ends,
-                     "closed_loop_halt": closed_halts, "closed_loop_clipped_end": clipped_ends})
+                     "closed_loop_halt": closed_halts, "closed_loop_clipped_end": clipped_ends,
+                     "closed_loop_clipped_halt": clipped_halts})
     env.close()
     return rows
 
 
 def model_paths(model, env_name: str, start, velocity_scale: float, actions=None, policy=None, horizon: int = 1000,
-                clip: bool = False):
-    """Each model on its own from the real start state, fed either the real episode's actions (open loop) or the
-    deterministic policy's action on the model's own state (closed loop, as the planner's paths but without the
-    sampling noise; clipped to the env's bounds only with `clip`, as the planner's --clip-model-actions): per model, the step count at which its predicted state is unhealthy (where the pessimistic
-    MDP ends the path; compare with the real length), and the first step whose (s, a) the models disagree on beyond
-    the threshold; None where neither comes."""
+                clip: bool = False) -> tuple[list, list]:
+    """Each model on its own from the real start state, as a path of the pessimistic MDP: fed either `actions`, the
+    real episode's (open loop), or the deterministic `policy`'s action on the model's own state (closed loop: the
+    planner's paths without the sampling noise; actions and states clamped to +-100 as the planner does, and the
+    action clipped to the env's bounds only with `clip`, as --clip-model-actions). A path ends at the first step
+    whose (s, a) the models disagree on beyond the threshold (HALT) or whose predicted state is unhealthy. Returns,
+    per model, the step count at which it ended unhealthy (comparable to the real episode's length) and the 0-based
+    step at which it halted; None for what did not end it (both None: it ran the whole horizon)."""
     import torch
 
     sys.path.insert(0, str(REPO / "algorithms"))
     import morel
 
+    if (actions is None) == (policy is None):
+        raise ValueError("model_paths needs exactly one of actions (open loop) and policy (closed loop)")
     n = model.n
-    chain, ends, halts = start.expand(n, -1).clone(), [None] * n, [None] * n
+    chain, ends, halts, alive = start.expand(n, -1).clone(), [None] * n, [None] * n, [True] * n
     with torch.no_grad():
         for t in range(len(actions) if actions is not None else horizon):
-            a = actions[t].expand(n, -1) if actions is not None else policy(chain)
-            a = a.clamp(-1.0, 1.0) if clip or actions is not None else a
-            pred, _ = model(chain, a)  # every model on every chain's state
-            disc, chain = morel.disagreement(pred), pred[torch.arange(n), torch.arange(n)]
+            a = actions[t].expand(n, -1) if actions is not None else policy(chain).clamp(-100.0, 100.0)
+            pred, _ = model(chain, a.clamp(-1.0, 1.0) if clip else a)  # every model on every chain's state
+            disc, chain = morel.disagreement(pred), pred[torch.arange(n), torch.arange(n)].clamp(-100.0, 100.0)
             unhealthy = morel.known_termination(env_name, chain, velocity_scale)
             for i in range(n):
-                if halts[i] is None and disc[i] > model.threshold:
+                if alive[i] and disc[i] > model.threshold:
                     halts[i] = t
-                if ends[i] is None and unhealthy[i]:
+                if alive[i] and unhealthy[i]:
                     ends[i] = t + 1
-            if all(e is not None for e in ends):
+                alive[i] = alive[i] and halts[i] is None and ends[i] is None
+            if not any(alive):
                 break
     return ends, halts
 
@@ -124,14 +130,16 @@ def main(argv=None):
     rows = probe(a.checkpoint, config, a.episodes)
     print(f"{a.checkpoint}: the policy at iteration {rows[0]['iteration'] if rows else '?'}")
     lines = ["| episode | return | length | ended | first step USAD halts | model error (relative) | open loop: each "
-             "model's path ends at | open loop: first halt | closed loop: ends at | closed loop: first halt | "
-             "closed loop, actions clipped: ends at |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "model's path ends unhealthy at | open loop: halts at | closed loop: ends at | closed loop: halts at | "
+             "closed loop, actions clipped: ends at | closed loop, actions clipped: halts at |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     steps = lambda v: ", ".join("never" if x is None else str(x) for x in v)
     for i, r in enumerate(rows):
         halt = "never" if r["first_halt_step"] is None else r["first_halt_step"]
         lines.append(f"| {i} | {r['return']:.0f} | {r['length']} | {r['ended']} | {halt} | {r['relative_model_error']:.3f} | "
                      f"{steps(r['open_loop_end'])} | {steps(r['open_loop_halt'])} | {steps(r['closed_loop_end'])} | "
-                     f"{steps(r['closed_loop_halt'])} | {steps(r['closed_loop_clipped_end'])} |")
+                     f"{steps(r['closed_loop_halt'])} | {steps(r['closed_loop_clipped_end'])} | "
+                     f"{steps(r['closed_loop_clipped_halt'])} |")
     print("\n".join(lines))
     return rows
 

@@ -177,3 +177,39 @@ def test_heldout_tool_compares_the_run_on_its_file_and_another(tiny_dataset, tmp
     assert row["train_loss"] == same["train_loss"] and row["heldout_loss"] != pytest.approx(row["train_loss"], rel=1e-3)
     with pytest.raises(SystemExit, match="no config.json"):
         dt_heldout.main([str(tmp_path)])
+    with pytest.raises(SystemExit, match="pass --heldout-file"):  # a --dataset-path run has no built kind to hold out
+        dt_heldout.main([str(run)])
+    # the held-out states get the training file's standardisation
+    args = dt.Args(context_len=5)
+    train_segments = dt.Segments(dt.load_hdf5(train), args, torch.device("cpu"))
+    other_data = dt.load_hdf5(other)
+    other_segments = dt.Segments(other_data, args, torch.device("cpu"))
+    assert not torch.allclose(other_segments.obs_mean, train_segments.obs_mean)
+    dt_heldout.restandardise(other_segments, train_segments)
+    raw = torch.as_tensor(other_data["observations"][:len(other_segments.obs)])
+    torch.testing.assert_close(other_segments.obs, (raw - train_segments.obs_mean) / train_segments.obs_std)
+
+
+def test_heldout_tool_finds_the_checkpoints_in_the_git_history(tmp_path):
+    """Every commit that changed RUN/checkpoint.pt gives one checkpoint (read from git, not written to disk), the tree's
+    copy one more; a commit that deleted it gives none."""
+    import subprocess
+
+    from benchmark import dt_heldout
+
+    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path, check=True,
+                                    capture_output=True)
+    git("init", "-q")
+    run = tmp_path / "runs" / "dt__x"
+    run.mkdir(parents=True)
+    for step in (5, 10):
+        torch.save({"step": step}, run / "checkpoint.pt")
+        git("add", "-A")
+        git("commit", "-qm", f"step {step}")
+    git("rm", "-q", "runs/dt__x/checkpoint.pt")
+    git("commit", "-qm", "finished")
+    run.mkdir(parents=True, exist_ok=True)  # git rm took the emptied folder with it
+    torch.save({"step": 15}, run / "checkpoint.pt")
+    found = dt_heldout.checkpoints(run, repo=tmp_path)
+    steps = [torch.load(f, weights_only=True)["step"] for _, f in found]
+    assert [label for label, _ in found][0] == "tree" and sorted(steps) == [5, 10, 15]

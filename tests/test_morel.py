@@ -136,10 +136,13 @@ def test_fisher_vector_product_is_the_hessian_of_the_mean_kl():
     kl_grad = torch.autograd.grad(morel.mean_kl(policy, obs, old_mean, old_log_std), params, create_graph=True)
     flat = torch.cat([g.reshape(-1) for g in kl_grad])
     product = morel.fisher_vector_product(policy, obs, damping=1e-2)
-    for seed in range(3):
-        v = torch.randn(len(flat), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    vs = [torch.randn(len(flat), generator=torch.Generator().manual_seed(seed), dtype=torch.float64) for seed in range(3)]
+    kept = [v.clone() for v in vs]
+    results = [product(v) for v in vs]  # checked after all calls: a result must not share the product's buffers
+    for v, before, result in zip(vs, kept, results):
+        torch.testing.assert_close(v, before)  # v is only read
         by_autograd = torch.cat([h.reshape(-1) for h in torch.autograd.grad(flat @ v, params, retain_graph=True)])
-        torch.testing.assert_close(product(v), by_autograd + 1e-2 * v)
+        torch.testing.assert_close(result, by_autograd + 1e-2 * v)
 
 
 def test_npg_step_moves_the_policy_by_the_normalised_step_size():
@@ -316,21 +319,32 @@ def test_probe_replays_the_evaluation_and_reports_lengths(tiny_dataset, tmp_path
 
 
 def test_probe_model_paths_end_where_the_predicted_state_turns_unhealthy():
-    """A handmade ensemble that lowers the hopper's height by 0.1 a step from 1.25: every model's path, open or closed
-    loop, ends at step 6 (height 0.65 < 0.7); with a threshold below every disagreement each path halts at step 0."""
+    """A handmade ensemble: the hopper's height changes by -0.1 + 0.04 relu(a_0) a step from 1.25, and the policy's
+    a_0 is 2. Fed the real actions (zero) every path ends unhealthy at step 6 (height 0.65 < 0.7); closed loop with
+    the action unclipped at step 28 (-0.02 a step), clipped to 1 at step 10 (-0.06); with a threshold below every
+    disagreement each path halts at step 0 and so does not end unhealthy."""
     from benchmark import morel_probe
 
     model = morel.DynamicsEnsemble(11, 3, 4, 8, learn_reward=False)
+    policy = morel.GaussianMLPPolicy(11, 3, 8, -0.25)
     with torch.no_grad():
         for layer in model.layers:
             layer.weight.zero_()
             layer.bias.zero_()
-        model.out_shift.zero_()[0] = -0.1  # s' = s + (0, ..., 0) * scale + shift: z falls by 0.1
+        model.layers[0].weight[:, 11, 0] = 1.0  # hidden unit 0 = relu(a_0) (inputs: 11 state entries, then a)
+        model.layers[1].weight[:, 0, 0] = 1.0
+        model.layers[2].weight[:, 0, 0] = 0.04  # into the height's change
+        model.out_shift.zero_()[0] = -0.1
+        policy.net[-1].weight.zero_()
+        policy.net[-1].bias.copy_(torch.tensor([2.0, 0.0, 0.0]))
     start = torch.zeros(11)
     start[0] = 1.25
-    policy = morel.GaussianMLPPolicy(11, 3, 8, -0.25)
-    ends, halts = morel_probe.model_paths(model, "hopper", start, 1.0, actions=torch.zeros(50, 3))
-    assert ends == [6] * 4 and halts == [None] * 4
+    paths = lambda **kw: morel_probe.model_paths(model, "hopper", start, 1.0, **kw)
+    assert paths(actions=torch.zeros(50, 3)) == ([6] * 4, [None] * 4)
+    assert paths(policy=policy, horizon=50) == ([28] * 4, [None] * 4)
+    assert paths(policy=policy, horizon=50, clip=True) == ([10] * 4, [None] * 4)
+    assert paths(policy=policy, horizon=20) == ([None] * 4, [None] * 4)  # the horizon comes first
     model.threshold.fill_(-1.0)
-    ends, halts = morel_probe.model_paths(model, "hopper", start, 1.0, policy=policy, horizon=50)
-    assert ends == [6] * 4 and halts == [0] * 4
+    assert paths(policy=policy, horizon=50) == ([None] * 4, [0] * 4)
+    with pytest.raises(ValueError, match="exactly one"):
+        paths(horizon=5)
