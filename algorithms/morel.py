@@ -72,7 +72,8 @@ Data convention: the model learns s' for every transition; terminals and timeout
 Long fits resume: checkpoint.pt is written every `--fit-checkpoint-every` epochs of the dynamics fit (models,
 optimiser, epoch, RNG), so `--resume` continues an interrupted fit at its last saved epoch (the BRAC-style fit of
 1M transitions takes hours on a CPU); after the fit it holds the planner's state as in every script.
-`--dynamics-from RUN/checkpoint.pt` reuses another run's fitted models (planner variants on one fit).
+After the fit the models alone go to RUN/dynamics.pt, which stays when the run ends (checkpoint.pt does not);
+`--dynamics-from RUN/dynamics.pt` reuses them (planner variants on one fit).
 
 Speed: the 4 models are one batched ensemble (EnsembleLinear), and every model step advances all 200
 paths through all 4 models in one forward, which also yields the disagreement (no second pass); the
@@ -134,8 +135,9 @@ class Args:
     """feed the models the sampled action clipped to the env's bounds [-1, 1], as the real env applies it (the
     code feeds it clamped at +-100 only, so the models extrapolate where the policy's mean leaves the data's range)"""
     dynamics_from: str | None = None
-    """checkpoint.pt of an earlier morel.py run on the same data: take its fitted models and skip the fit (the
-    threshold is recomputed with this run's options), so planner variants share one fit"""
+    """dynamics.pt (or a checkpoint.pt written after the fit) of an earlier morel.py run on the same data: take its
+    fitted models and skip the fit (the threshold is recomputed with this run's options), so planner variants share
+    one fit"""
     learn_reward: bool = False
     """fit a reward head on (s, a, s') instead of the known reward (not needed for hopper, walker2d, halfcheetah)"""
     velocity_scale: float = 0.02
@@ -616,6 +618,10 @@ def main(args: Args) -> dict:
         with torch.no_grad():
             disc = torch.cat([disagreement(model(o, a)[0]) for o, a in zip(obs.split(8192), actions.split(8192))])
             model.threshold.copy_(threshold_from(disc, args.threshold_rule, args.pessimism_coef, args.beta))
+        if not args.dynamics_from:  # the fitted models alone, kept after the run ends: for --dynamics-from
+            tmp = run.dir / "dynamics.pt.tmp"
+            torch.save({"dynamics": model.state_dict()}, tmp)
+            tmp.replace(run.dir / "dynamics.pt")
         bc_optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
         for _ in range(args.bc_epochs * (len(obs) // args.batch_size)):  # BC init: MSE of the mean
             idx = torch.randint(0, len(obs), (args.batch_size,), device=device)

@@ -376,6 +376,22 @@ def test_published_scores_name_known_scripts_and_tasks_and_normalize_raw_returns
             assert algo in preset["algos"] and section in table and section.split()[0] == algo, (name, algo, section)
 
 
+def test_preset_flags_name_each_runs_own_env_dataset_and_seed():
+    """{env}, {dataset} and {seed} in a preset's flag become the run's own (a per-run file such as the fitted
+    models a planner variant reuses); a flag without them passes unchanged."""
+    from benchmark.grid import runs
+
+    preset = {"tasks": ["hopper-eps-1", "halfcheetah-2x3-medium"], "seeds": [0, 2],
+              "algos": {"morel": ["--clip-model-actions", "--dynamics-from", "d/{env}-{dataset}-s{seed}.pt"]}}
+    got = {name: argv[-3:] for name, argv, _ in runs(preset, Path("/nonexistent"))}
+    flag = ["--clip-model-actions", "--dynamics-from"]
+    assert got == {"morel__hopper-eps-1__s0": [*flag, "d/hopper-eps-1-s0.pt"],
+                   "morel__hopper-eps-1__s2": [*flag, "d/hopper-eps-1-s2.pt"],
+                   "morel__halfcheetah-2x3-medium__s0": [*flag, "d/halfcheetah-2x3-medium-s0.pt"],
+                   "morel__halfcheetah-2x3-medium__s2": [*flag, "d/halfcheetah-2x3-medium-s2.pt"]}
+    assert preset["algos"]["morel"][-1] == "d/{env}-{dataset}-s{seed}.pt"  # the preset itself is left as it was
+
+
 def test_every_preset_command_parses_with_its_scripts_options():
     """Each run of every preset in benchmark/presets.toml parses with its script's Args (a misspelt or removed
     option fails here, not hours into a benchmark)."""

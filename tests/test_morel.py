@@ -275,19 +275,25 @@ def test_clip_model_actions_feeds_the_models_the_action_the_env_applies(clip):
 
 
 def test_dynamics_from_reuses_another_runs_fit(tiny_dataset, tmp_path):
-    """A second run with --dynamics-from skips the fit, plans with the first run's models (the same weights and,
-    with the same options, the same threshold) and refuses a file that holds no finished fit."""
+    """A run writes its fitted models to dynamics.pt, which outlives the run (checkpoint.pt does not, without
+    --save-model); a second run with --dynamics-from that file skips the fit (and writes no dynamics.pt of its own),
+    plans with the first run's models (the same weights and, with the same options, the same threshold) and refuses
+    a file that holds no finished fit."""
     data = str(tiny_dataset("hopper", "pure"))
     common = ["algorithms/morel.py", "--dataset-path", data, "--threads", "1", "--device", "cpu", "--fit-epochs", "2",
               "--model-hidden", "32", "--horizon", "20", "--paths-per-model", "4", "--bc-epochs", "1",
               "--total-steps", "1", "--eval-episodes", "0", "--save-model"]
     run_cli([*common, "--run-dir", str(tmp_path / "a")])
     (a,) = (tmp_path / "a").glob("morel__*")
-    run_cli([*common, "--run-dir", str(tmp_path / "b"), "--dynamics-from", str(a / "checkpoint.pt"),
+    fitted = torch.load(a / "dynamics.pt", weights_only=True)
+    assert set(fitted) == {"dynamics"}
+    run_cli([*common, "--run-dir", str(tmp_path / "b"), "--dynamics-from", str(a / "dynamics.pt"),
              "--clip-model-actions"])
     (b,) = (tmp_path / "b").glob("morel__*")
+    assert not (b / "dynamics.pt").exists()
     first, second = (torch.load(d / "checkpoint.pt", weights_only=True)["dynamics"] for d in (a, b))
     assert all(torch.equal(first[k], second[k]) for k in first)  # threshold included
+    assert fitted["dynamics"].keys() == first.keys() and all(torch.equal(v, first[k]) for k, v in fitted["dynamics"].items())
     row_a, row_b = (json.loads((d / "metrics.jsonl").read_text().splitlines()[0]) for d in (a, b))
     assert row_b["speed/model_fit_s"] == 0.0 and row_b["train/threshold"] == row_a["train/threshold"]
     assert row_b["train/dynamics_loss"] == pytest.approx(row_a["train/dynamics_loss"], rel=0.5)
