@@ -316,8 +316,9 @@ def fit_dynamics(model: DynamicsEnsemble, optimizer, obs, actions, targets, batc
 
 
 def load_fitted_dynamics(model: DynamicsEnsemble, path: str, obs, actions, targets):
-    """Load the models of another run's checkpoint.pt (written after its fit) into `model`; returns their fit loss
-    on this run's data, which also shows that the file's models were fitted to it (normalisers included)."""
+    """Load the models of another run's dynamics.pt (or a checkpoint.pt written after its fit) into `model`; returns
+    their fit loss on this run's data, which also shows that the file's models were fitted to it (normalisers
+    included)."""
     try:
         saved = torch.load(path, weights_only=True, map_location="cpu")
     except (OSError, RuntimeError) as e:
@@ -618,10 +619,6 @@ def main(args: Args) -> dict:
         with torch.no_grad():
             disc = torch.cat([disagreement(model(o, a)[0]) for o, a in zip(obs.split(8192), actions.split(8192))])
             model.threshold.copy_(threshold_from(disc, args.threshold_rule, args.pessimism_coef, args.beta))
-        if not args.dynamics_from:  # the fitted models alone, kept after the run ends: for --dynamics-from
-            tmp = run.dir / "dynamics.pt.tmp"
-            torch.save({"dynamics": model.state_dict()}, tmp)
-            tmp.replace(run.dir / "dynamics.pt")
         bc_optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
         for _ in range(args.bc_epochs * (len(obs) // args.batch_size)):  # BC init: MSE of the mean
             idx = torch.randint(0, len(obs), (args.batch_size,), device=device)
@@ -634,6 +631,12 @@ def main(args: Args) -> dict:
         run.save_checkpoint(0, modules, 0.0)  # the fitted models survive a crash in the planning phase
         # train() reloads this checkpoint under --resume and takes its wall time as the time so far: count from now
         run.wall_offset, run.t0 = run.wall(), time.time()
+    if not args.dynamics_from and not (run.dir / "dynamics.pt").exists():
+        # the fitted models alone, for --dynamics-from: unlike checkpoint.pt, this file stays when the run ends
+        fitted = model.state_dict() if saved is None or "fit_progress" in saved else saved["dynamics"]
+        tmp = run.dir / "dynamics.pt.tmp"
+        torch.save({"dynamics": fitted}, tmp)
+        tmp.replace(run.dir / "dynamics.pt")
 
     def update(step: int) -> dict:
         first = starts[torch.randint(0, len(starts), (args.paths_per_model,), device=device)]

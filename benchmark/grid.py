@@ -71,8 +71,8 @@ def per_run(flag: str, own: dict) -> str:
 def runs(preset: dict, run_dir: Path, only: set[str] | None = None, tasks: set[str] | None = None):
     """(name, argv, done) for every algorithm x task x seed of the preset (`seeds_by_algo` overrides `seeds`,
     `tasks_by_algo` overrides `tasks`), or of the algorithms in `only` and the tasks in `tasks`. Every run gets
-    --resume: an interrupted run continues from its last checkpoint. In a flag, `{env}`, `{dataset}` and `{seed}`
-    stand for the run's own (a per-run file: `--dynamics-from benchmark/results/morel/dynamics-{dataset}-s{seed}.pt`)."""
+    --resume: an interrupted run continues from its last checkpoint. In a flag (`common` or the
+    algorithm's), `{env}`, `{dataset}` and `{seed}` stand for the run's own (a per-run file: `--dynamics-from benchmark/results/morel/dynamics-{dataset}-s{seed}.pt`)."""
     for algo, flags in preset["algos"].items():
         if only and algo not in only:
             continue
@@ -88,8 +88,8 @@ def runs(preset: dict, run_dir: Path, only: set[str] | None = None, tasks: set[s
                 done = any(run_dir.glob(f"{name}__*/summary.json"))
                 own = {"{env}": env, "{dataset}": dataset, "{seed}": str(seed)}
                 argv = ["algorithms/" + algo + ".py", "--env", env, "--dataset", dataset, "--seed", str(seed),
-                        "--threads", "1", "--run-dir", str(run_dir), "--resume", *preset.get("common", []),
-                        *(per_run(f, own) for f in flags)]
+                        "--threads", "1", "--run-dir", str(run_dir), "--resume",
+                        *(per_run(f, own) for f in [*preset.get("common", []), *flags])]
                 yield name, argv, done
 
 

@@ -381,9 +381,10 @@ def test_preset_flags_name_each_runs_own_env_dataset_and_seed():
     models a planner variant reuses); a flag without them passes unchanged."""
     from benchmark.grid import runs
 
-    preset = {"tasks": ["hopper-eps-1", "halfcheetah-2x3-medium"], "seeds": [0, 2],
+    preset = {"tasks": ["hopper-eps-1", "halfcheetah-2x3-medium"], "seeds": [0, 2], "common": ["--note", "{seed}"],
               "algos": {"morel": ["--clip-model-actions", "--dynamics-from", "d/{env}-{dataset}-s{seed}.pt"]}}
     got = {name: argv[-3:] for name, argv, _ in runs(preset, Path("/nonexistent"))}
+    assert [argv[-4] for _, argv, _ in runs(preset, Path("/nonexistent"))] == ["0", "2", "0", "2"]  # common too
     flag = ["--clip-model-actions", "--dynamics-from"]
     assert got == {"morel__hopper-eps-1__s0": [*flag, "d/hopper-eps-1-s0.pt"],
                    "morel__hopper-eps-1__s2": [*flag, "d/hopper-eps-1-s2.pt"],

@@ -297,6 +297,14 @@ def test_dynamics_from_reuses_another_runs_fit(tiny_dataset, tmp_path):
     row_a, row_b = (json.loads((d / "metrics.jsonl").read_text().splitlines()[0]) for d in (a, b))
     assert row_b["speed/model_fit_s"] == 0.0 and row_b["train/threshold"] == row_a["train/threshold"]
     assert row_b["train/dynamics_loss"] == pytest.approx(row_a["train/dynamics_loss"], rel=0.5)
+    # a run whose fit ended before it wrote dynamics.pt (older code) writes it when resumed, from its checkpoint
+    (a / "summary.json").unlink()
+    (a / "dynamics.pt").unlink()
+    run_cli([*common[:-5], "--total-steps", "2", "--eval-episodes", "0", "--save-model", "--run-dir", str(tmp_path / "a"),
+             "--resume"])
+    assert [d.name for d in (tmp_path / "a").glob("morel__*")] == [a.name]  # resumed, not a new run
+    assert json.loads((a / "summary.json").read_text())["total_steps"] == 2
+    assert all(torch.equal(v, first[k]) for k, v in torch.load(a / "dynamics.pt", weights_only=True)["dynamics"].items())
     mid_fit = torch.load(a / "checkpoint.pt", weights_only=True) | {"fit_progress": {"epochs": 1, "seconds": 1.0}}
     torch.save(mid_fit, tmp_path / "mid.pt")
     p = run_cli([*common, "--run-dir", str(tmp_path / "c"), "--dynamics-from", str(tmp_path / "mid.pt")], check=False)
