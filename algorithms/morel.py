@@ -65,7 +65,9 @@ Not a departure, an option: the models get the sampled action clamped at +-100, 
 clips it to [-1, 1]; where the policy's mean leaves the data's action range the models extrapolate and the env
 does not (on hopper-medium at the D4RL config, by iteration 360 the mean was beyond +-1 on 10-48% of the data's
 states per action dimension, up to 4.6, as the real return fell from 2521 at iteration 180 to ~1200 while the
-model return rose). `--clip-model-actions` feeds the models the action the env would apply.
+model return rose). `--clip-model-actions` feeds the models the action the env would apply; on hopper `pure`
+(BRAC-style config, seed 0) the code's default fell to 17.6 normalized by iteration 250 and the clipped planner held
+94.5-100.2 from iteration 70 to 430 (benchmark/results/morel/README.md). The default stays the code's.
 Data convention: the model learns s' for every transition; terminals and timeouts end dataset paths
 (start states are the first state of each path); the pessimistic MDP terminates where the env would.
 
