@@ -619,8 +619,10 @@ def main_multi_agent(args: Args) -> dict:
         torch.nn.utils.clip_grad_norm_(actors.parameters(), 20.0)
         actor_opt.step()
         q_tot = (mix(k, q_agents) * transition).sum() / (transition.sum() * td_error.shape[0])
+        logged = (step + 1) % args.log_every == 0 or step + 1 == args.total_steps  # train()'s log steps
+        ess = {"actor_ess": effective_sample_size(w, transition)} if logged else {}
         return {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_tot": q_tot.detach(),
-                "target_weight_max": weights.max(), "actor_ess": effective_sample_size(w, transition)}
+                "target_weight_max": weights.max()} | ess
 
     def evaluator() -> dict:
         rets, lengths = evaluate_decentralised(actors, fact, args.env, args.eval_episodes, 10_000 + 1000 * args.seed,

@@ -35,7 +35,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def probe(checkpoint: Path, config: dict, episodes: int) -> list[dict]:
+def load_planner(checkpoint: Path, config: dict):
+    """The morel module, the checkpoint's contents, its dynamics ensemble and the observation scale it was fit on."""
     import torch
 
     sys.path.insert(0, str(REPO / "algorithms"))
@@ -44,15 +45,27 @@ def probe(checkpoint: Path, config: dict, episodes: int) -> list[dict]:
     saved = torch.load(checkpoint, weights_only=True, map_location="cpu")
     if "policy" not in saved or "fit_progress" in saved:
         raise SystemExit(f"error: {checkpoint} holds no planner state (written during the dynamics fit, or not morel.py's).")
+    env = morel.make_env(config["env"])
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    model = morel.DynamicsEnsemble(obs_dim, act_dim, config["n_models"], config["model_hidden"], config["learn_reward"])
+    model.load_state_dict(saved["dynamics"])
+    scale = torch.ones(obs_dim)
+    scale[morel.N_POSITIONS[config["env"]]:] = config["velocity_scale"]
+    return morel, saved, model, scale
+
+
+def probe(planner, config: dict, episodes: int) -> list[dict]:
+    """`episodes` real episodes of the checkpoint's deterministic policy (`planner` from load_planner), each with
+    the models' one-step error and USAD's disc along it, and the models' own paths from its start state."""
+    import torch
+
+    morel, saved, model, scale = planner
     env_name = config["env"]
     env = morel.make_env(env_name)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    model = morel.DynamicsEnsemble(obs_dim, act_dim, config["n_models"], config["model_hidden"], config["learn_reward"])
-    model.load_state_dict(saved["dynamics"])
     policy = morel.GaussianMLPPolicy(obs_dim, act_dim, config["policy_hidden"], config["init_log_std"])
     policy.load_state_dict(saved["policy"])
-    scale = torch.ones(obs_dim)
-    scale[morel.N_POSITIONS[env_name]:] = config["velocity_scale"]
     rows = []
     for i in range(episodes):
         obs, _ = env.reset(seed=10_000 + 1000 * config["seed"] + i)  # the script's evaluation seeds
@@ -90,23 +103,15 @@ def probe(checkpoint: Path, config: dict, episodes: int) -> list[dict]:
     return rows
 
 
-def data_disagreement(checkpoint: Path, config: dict) -> dict:
+def data_disagreement(planner, config: dict) -> dict:
     """USAD's disc over every (s, a) of the run's dataset, computed as morel.py does before it sets the threshold:
     the threshold the checkpoint holds, the distribution's mean, std, quantiles and max, and the values themselves."""
     import argparse
 
     import torch
 
-    sys.path.insert(0, str(REPO / "algorithms"))
-    import morel
-
-    saved = torch.load(checkpoint, weights_only=True, map_location="cpu")
+    morel, _, model, scale = planner
     data = morel.load_data(argparse.Namespace(**config))
-    obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
-    model = morel.DynamicsEnsemble(obs_dim, act_dim, config["n_models"], config["model_hidden"], config["learn_reward"])
-    model.load_state_dict(saved["dynamics"])
-    scale = torch.ones(obs_dim)
-    scale[morel.N_POSITIONS[config["env"]]:] = config["velocity_scale"]
     obs = torch.as_tensor(data["observations"], dtype=torch.float32) * scale
     actions = torch.as_tensor(data["actions"], dtype=torch.float32)
     with torch.no_grad():
@@ -180,7 +185,8 @@ def main(argv=None):
     if not config_path.exists():
         raise SystemExit(f"error: no config.json at {config_path}; pass the run's with --config.")
     config = json.loads(config_path.read_text())
-    rows = probe(a.checkpoint, config, a.episodes)
+    planner = load_planner(a.checkpoint, config)
+    rows = probe(planner, config, a.episodes)
     print(f"{a.checkpoint}: the policy at iteration {rows[0]['iteration'] if rows else '?'}")
     lines = ["| episode | return | length | ended | first step USAD halts | model error (relative) | open loop: each "
              "model's path ends unhealthy at | open loop: halts at | closed loop: ends at | closed loop: halts at | "
@@ -195,7 +201,7 @@ def main(argv=None):
                      f"{steps(r['closed_loop_clipped_halt'])} |")
     print("\n".join(lines))
     if a.disc:
-        data_disc = data_disagreement(a.checkpoint, config)
+        data_disc = data_disagreement(planner, config)
         print()
         print("\n".join(disc_table(data_disc, rows)))
         return rows, data_disc
