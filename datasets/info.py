@@ -6,6 +6,7 @@
     python -m datasets.info --table FILE ...  # built files as the README's markdown table
     python -m datasets.info --plot-policies datasets/policies/sac_curves.png  # SAC curves, shipped roles marked
     python -m datasets.info --plot FILE [--out PNG]  # a PointMaze file's demonstrations over its maze
+    python -m datasets.info FILE --at-least 50  # how many complete episodes score 50 or more (normalized)
 """
 from __future__ import annotations
 
@@ -30,6 +31,22 @@ def describe(data: dict) -> dict:
             "episode_length": {"mean": float(lens.mean()), "min": int(lens.min()), "max": int(lens.max())},
             "reward": {"mean": float(data["rewards"].mean()), "std": float(data["rewards"].std())},
             "action_range": [float(data["actions"].min()), float(data["actions"].max())]}
+
+
+def episodes_at_least(data: dict, env: str, score: float) -> dict:
+    """The complete episodes (the data's trailing cut one left out, as `complete_episode_returns`) whose
+    normalized return is at least `score`: how many, and what share of the complete episodes' transitions
+    they hold; with the best episode's normalized return."""
+    from .build import complete_episode_returns
+    from .envs import normalized_score
+
+    returns = normalized_score(env, complete_episode_returns(data))
+    ends = np.flatnonzero(data["terminals"] | data["timeouts"])
+    lengths = np.diff(np.r_[-1, ends])[: len(returns)] if len(ends) else np.array([len(data["rewards"])])
+    good = returns >= score
+    return {"score": float(score), "episodes": int(len(returns)), "at_least": int(good.sum()),
+            "transitions": int(lengths.sum()), "transitions_at_least": int(lengths[good].sum()),
+            "best": float(returns.max())}
 
 
 def manifest_table() -> str:
@@ -174,6 +191,10 @@ def main(argv=None):
     p.add_argument("--plot-policies", metavar="PNG", help="plot the SAC runs' curves with the shipped roles")
     p.add_argument("--plot", metavar="FILE", help="draw a PointMaze dataset over its maze (a PNG beside FILE)")
     p.add_argument("--out", metavar="PNG", help="with --plot: where to save the PNG")
+    p.add_argument("--at-least", type=float, metavar="SCORE",
+                   help="also count the complete episodes whose normalized return is at least SCORE")
+    p.add_argument("--env", help="with --at-least: the env whose reference scores normalize returns (default: "
+                                 "the file's 'env' attribute; needed for D4RL and Minari files)")
     a = p.parse_args(argv)
     if a.plot:
         print(plot_maze_data(a.plot, a.out))
@@ -201,6 +222,18 @@ def main(argv=None):
           f"[{d['action_range'][0]:.3f}, {d['action_range'][1]:.3f}]")
     for k, v in data["attrs"].items():
         print(f"  {k}: {v.item() if hasattr(v, 'item') else v}")
+    if a.at_least is not None:
+        from .envs import ENVS
+
+        env = a.env or str(data["attrs"].get("env", ""))
+        if env not in ENVS:
+            raise SystemExit(f"error: --at-least needs an env to normalize returns, and got '{env}'. "
+                             f"Pass --env, one of: {', '.join(ENVS)}.")
+        e = episodes_at_least(data, env, a.at_least)
+        share = 100 * e["transitions_at_least"] / e["transitions"]
+        print(f"  complete episodes scoring >= {e['score']:g} (normalized): {e['at_least']:,} of {e['episodes']:,}, "
+              f"holding {e['transitions_at_least']:,} of their {e['transitions']:,} transitions ({share:.1f}%); "
+              f"best {e['best']:.1f}")
 
 
 if __name__ == "__main__":

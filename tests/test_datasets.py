@@ -190,6 +190,34 @@ def test_info_cli(tiny_dataset):
     assert rows[3].endswith(" / ".join(f"{p['return_mean']:.1f}" for p in parts.values()) + " |")
 
 
+def test_episodes_at_least_counts_complete_episodes():
+    """Three complete episodes scoring 60, 40 and 55 (normalized) and a trailing cut one scoring 90: the cut one
+    is left out, and 2 of the 3 (7 of their 9 transitions) score 50 or more."""
+    from datasets.envs import ENVS
+    from datasets.info import episodes_at_least
+
+    _, lo, hi = ENVS["hopper"]
+    lengths, scores = [3, 2, 4, 2], [60.0, 40.0, 55.0, 90.0]
+    rewards = np.concatenate([np.full(n, (lo + s / 100 * (hi - lo)) / n) for n, s in zip(lengths, scores)])
+    ends = np.cumsum(lengths) - 1
+    terminals, timeouts = np.zeros(len(rewards), bool), np.zeros(len(rewards), bool)
+    terminals[ends[1]] = True
+    timeouts[ends[[0, 2, 3]]] = True
+    data = {"rewards": rewards.astype(np.float32), "terminals": terminals, "timeouts": timeouts}
+    e = episodes_at_least(data, "hopper", 50)
+    assert (e["episodes"], e["at_least"], e["transitions"], e["transitions_at_least"]) == (3, 2, 9, 7)
+    assert e["best"] == pytest.approx(60.0, abs=1e-3)
+    assert episodes_at_least(data, "hopper", 0)["at_least"] == 3
+
+
+def test_info_at_least_cli(tiny_dataset):
+    f = str(tiny_dataset("hopper", "medium"))
+    line = run_cli(["-m", "datasets.info", f, "--at-least", "0"]).stdout.strip().splitlines()[-1]
+    assert line.startswith("  complete episodes scoring >= 0 (normalized): ") and "(100.0%)" in line
+    p = run_cli(["-m", "datasets.info", f, "--at-least", "50", "--env", "nope"], check=False)
+    assert p.returncode != 0 and "Pass --env, one of: hopper" in p.stderr
+
+
 # ---- bad input: one clear message each ----
 
 def test_truncated_file_is_reported(tiny_dataset, tmp_path):
