@@ -425,7 +425,8 @@ def load_hdf5(path) -> dict:
 
     Without `next_observations` (original D4RL files), D4RL's `qlearning_dataset` convention is used:
     s' = observations[i+1], and the last step of each timeout-closed episode is dropped; the step before it,
-    now that episode's last, carries its timeout flag, so episode boundaries survive."""
+    now that episode's last, carries its timeout flag, so episode boundaries survive. Such a file's attrs get
+    `timeout_step_dropped`: an episode that ran the full time limit now holds one row less."""
     import h5py
 
     path = Path(path)
@@ -453,6 +454,7 @@ def load_hdf5(path) -> dict:
         ends_episode = d["timeouts"][keep + 1] & ~d["terminals"][keep]  # the next row was the dropped timeout step
         d = {k: (v[keep] if k != "next_observations" else v) for k, v in d.items()}
         d["timeouts"] = ends_episode
+        attrs["timeout_step_dropped"] = True
     out = {k: d[k].astype(np.float32) for k in ("observations", "actions", "rewards", "next_observations")}
     out |= {"terminals": d["terminals"], "timeouts": d["timeouts"], "attrs": attrs}
     return out

@@ -137,11 +137,13 @@ NORMALIZE_REWARD_TASKS = {("hopper", "medium")}
 def complete_episode_returns(data: dict, max_episode_steps: int) -> np.ndarray:
     """Returns of the complete episodes: those that end in a terminal or run the env's full time limit.
     An episode closed by a timeout before the limit is a cut of the data (the end of a collection part,
-    or of the file), not an episode, and would set a spurious minimum."""
+    or of the file), not an episode, and would set a spurious minimum. In an original D4RL file the loader
+    dropped each timeout step, so a full-length episode there holds `max_episode_steps - 1` rows."""
     ends = np.flatnonzero(data["terminals"] | data["timeouts"])
     starts = np.r_[0, ends[:-1] + 1]
     cumulative = np.r_[0.0, np.cumsum(data["rewards"], dtype=np.float64)]
-    complete = data["terminals"][ends] | (ends - starts + 1 >= max_episode_steps)
+    full_length = max_episode_steps - bool(data.get("attrs", {}).get("timeout_step_dropped", False))
+    complete = data["terminals"][ends] | (ends - starts + 1 >= full_length)
     return (cumulative[ends + 1] - cumulative[starts])[complete]
 
 
@@ -467,7 +469,8 @@ def load_hdf5(path) -> dict:
 
     Without `next_observations` (original D4RL files), D4RL's `qlearning_dataset` convention is used:
     s' = observations[i+1], and the last step of each timeout-closed episode is dropped; the step before it,
-    now that episode's last, carries its timeout flag, so episode boundaries survive."""
+    now that episode's last, carries its timeout flag, so episode boundaries survive. Such a file's attrs get
+    `timeout_step_dropped`: an episode that ran the full time limit now holds one row less."""
     import h5py
 
     path = Path(path)
@@ -495,6 +498,7 @@ def load_hdf5(path) -> dict:
         ends_episode = d["timeouts"][keep + 1] & ~d["terminals"][keep]  # the next row was the dropped timeout step
         d = {k: (v[keep] if k != "next_observations" else v) for k, v in d.items()}
         d["timeouts"] = ends_episode
+        attrs["timeout_step_dropped"] = True
     out = {k: d[k].astype(np.float32) for k in ("observations", "actions", "rewards", "next_observations")}
     out |= {"terminals": d["terminals"], "timeouts": d["timeouts"], "attrs": attrs}
     return out

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .envs import ENVS, check_env, make_env, normalized_score
 from .load import load_hdf5, load_minari
 
 
@@ -33,17 +34,21 @@ def describe(data: dict) -> dict:
             "action_range": [float(data["actions"].min()), float(data["actions"].max())]}
 
 
-def episodes_at_least(data: dict, env: str, score: float) -> dict:
-    """The complete episodes (the data's trailing cut one left out, as `complete_episode_returns`) whose
-    normalized return is at least `score`: how many, and what share of the complete episodes' transitions
-    they hold; with the best episode's normalized return."""
-    from .build import complete_episode_returns
-    from .envs import normalized_score
-
-    returns = normalized_score(env, complete_episode_returns(data))
+def episodes_at_least(data: dict, env: str, score: float, max_episode_steps: int) -> dict:
+    """The complete episodes whose normalized return is at least `score`: how many, and what share of the
+    complete episodes' transitions they hold; with the best one's normalized return. Complete as in the
+    scripts' reward range: ended by a terminal or by a timeout at the env's time limit (one row less in an
+    original D4RL file, whose loader drops each timeout step); a timeout before the limit is a cut of the data."""
     ends = np.flatnonzero(data["terminals"] | data["timeouts"])
-    lengths = np.diff(np.r_[-1, ends])[: len(returns)] if len(ends) else np.array([len(data["rewards"])])
-    good = returns >= score
+    lengths = ends - np.r_[0, ends[:-1] + 1] + 1
+    full_length = max_episode_steps - bool(data["attrs"].get("timeout_step_dropped", False))
+    complete = data["terminals"][ends] | (lengths >= full_length)
+    if not complete.any():
+        raise SystemExit(f"error: --at-least found no complete episode (none ends in a terminal or runs the "
+                         f"{max_episode_steps}-step time limit).")
+    cumulative = np.r_[0.0, np.cumsum(data["rewards"], dtype=np.float64)]
+    returns = normalized_score(env, cumulative[ends + 1] - cumulative[ends - lengths + 1])[complete]
+    lengths, good = lengths[complete], returns >= score
     return {"score": float(score), "episodes": int(len(returns)), "at_least": int(good.sum()),
             "transitions": int(lengths.sum()), "transitions_at_least": int(lengths[good].sum()),
             "best": float(returns.max())}
@@ -210,7 +215,14 @@ def main(argv=None):
         return
     if not (a.file or a.minari_id):
         p.error("give a FILE or --minari-id")
+    if a.env is not None:
+        check_env(a.env)
     data = load_minari(a.minari_id) if a.minari_id else load_hdf5(a.file)
+    env = a.env or str(data["attrs"].get("env", ""))
+    if a.at_least is not None and env not in ENVS:
+        raise SystemExit(f"error: --at-least normalizes returns by an env's reference scores, and "
+                         f"{a.file or a.minari_id} names no env of this project (no 'env' attribute, as in D4RL and "
+                         f"Minari files). Pass --env, one of: {', '.join(ENVS)}.")
     d = describe(data)
     print(f"{a.file or a.minari_id}")
     print(f"  transitions {d['transitions']:,}  episodes {d['episodes']:,}  (terminals {d['terminals']:,}, "
@@ -223,13 +235,9 @@ def main(argv=None):
     for k, v in data["attrs"].items():
         print(f"  {k}: {v.item() if hasattr(v, 'item') else v}")
     if a.at_least is not None:
-        from .envs import ENVS
-
-        env = a.env or str(data["attrs"].get("env", ""))
-        if env not in ENVS:
-            raise SystemExit(f"error: --at-least needs an env to normalize returns, and got '{env}'. "
-                             f"Pass --env, one of: {', '.join(ENVS)}.")
-        e = episodes_at_least(data, env, a.at_least)
+        env_made = make_env(env)
+        e = episodes_at_least(data, env, a.at_least, env_made.spec.max_episode_steps)
+        env_made.close()
         share = 100 * e["transitions_at_least"] / e["transitions"]
         print(f"  complete episodes scoring >= {e['score']:g} (normalized): {e['at_least']:,} of {e['episodes']:,}, "
               f"holding {e['transitions_at_least']:,} of their {e['transitions']:,} transitions ({share:.1f}%); "

@@ -154,6 +154,22 @@ def test_reward_range_uses_complete_episodes_only():
         cql.normalize_rewards({"rewards": rewards[:3], "terminals": terminals[:3], "timeouts": timeouts[:3]}, 3)
 
 
+
+def test_reward_range_counts_full_length_episodes_of_an_original_d4rl_file(tmp_path):
+    """Original D4RL layout (no next_observations), time limit 4: the loader drops each timeout step, so the two
+    full-length episodes keep 3 rows each and still count; the 2-step one closed by a timeout is a cut."""
+    import h5py
+
+    rewards = np.array([1, 1, 1, 9, 2, 2, 2, 5, 7, 7, 3], np.float32)
+    timeouts = np.array([0, 0, 0, 1, 0, 0, 0, 1, 0, 1, 0], bool)  # episodes: 4 steps, 4 steps, 2 steps (a cut)
+    with h5py.File(tmp_path / "d4rl.hdf5", "w") as f:
+        f["observations"] = np.zeros((11, 2), np.float32)
+        f["actions"] = np.zeros((11, 1), np.float32)
+        f["rewards"], f["terminals"], f["timeouts"] = rewards, np.zeros(11, bool), timeouts
+    data = cql.load_hdf5(tmp_path / "d4rl.hdf5")
+    assert data["attrs"]["timeout_step_dropped"]
+    np.testing.assert_array_equal(cql.complete_episode_returns(data, max_episode_steps=4), [3, 6])
+
 @pytest.mark.parametrize("dataset, expected", [("medium", True), ("medium-replay", False)])
 def test_reward_rescaling_default_follows_corl_per_task(tiny_dataset, tmp_path, dataset, expected):
     """CORL's configs rescale rewards on hopper-medium only; the kind of a --dataset-path file comes from its attrs."""

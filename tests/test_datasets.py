@@ -191,8 +191,9 @@ def test_info_cli(tiny_dataset):
 
 
 def test_episodes_at_least_counts_complete_episodes():
-    """Three complete episodes scoring 60, 40 and 55 (normalized) and a trailing cut one scoring 90: the cut one
-    is left out, and 2 of the 3 (7 of their 9 transitions) score 50 or more."""
+    """Time limit 3: episodes of 3 rows (timeout), 2 (terminal), 4 (timeout) scoring 60, 40 and 55 (normalized) and
+    a 2-row cut (a timeout before the limit) scoring 90: the cut is left out, and 2 of the 3 complete episodes
+    (7 of their 9 transitions) score 50 or more."""
     from datasets.envs import ENVS
     from datasets.info import episodes_at_least
 
@@ -203,19 +204,32 @@ def test_episodes_at_least_counts_complete_episodes():
     terminals, timeouts = np.zeros(len(rewards), bool), np.zeros(len(rewards), bool)
     terminals[ends[1]] = True
     timeouts[ends[[0, 2, 3]]] = True
-    data = {"rewards": rewards.astype(np.float32), "terminals": terminals, "timeouts": timeouts}
-    e = episodes_at_least(data, "hopper", 50)
+    data = {"rewards": rewards.astype(np.float32), "terminals": terminals, "timeouts": timeouts, "attrs": {}}
+    e = episodes_at_least(data, "hopper", 50, max_episode_steps=3)
     assert (e["episodes"], e["at_least"], e["transitions"], e["transitions_at_least"]) == (3, 2, 9, 7)
     assert e["best"] == pytest.approx(60.0, abs=1e-3)
-    assert episodes_at_least(data, "hopper", 0)["at_least"] == 3
+    assert episodes_at_least(data, "hopper", 0, max_episode_steps=3)["at_least"] == 3
+    # an original D4RL file's full-length episodes hold one row less: with a limit of 4 they still count
+    assert episodes_at_least({**data, "attrs": {"timeout_step_dropped": True}}, "hopper", 0, 4)["episodes"] == 3
+    assert episodes_at_least(data, "hopper", 0, 4)["episodes"] == 2  # only the terminal one and the 4-row one
+    with pytest.raises(SystemExit, match="no complete episode"):
+        episodes_at_least({**data, "terminals": terminals & False}, "hopper", 0, 7)  # rows 3-8 merge: 6 < 7
 
 
-def test_info_at_least_cli(tiny_dataset):
+def test_info_at_least_cli(tiny_dataset, tmp_path):
     f = str(tiny_dataset("hopper", "medium"))
     line = run_cli(["-m", "datasets.info", f, "--at-least", "0"]).stdout.strip().splitlines()[-1]
     assert line.startswith("  complete episodes scoring >= 0 (normalized): ") and "(100.0%)" in line
     p = run_cli(["-m", "datasets.info", f, "--at-least", "50", "--env", "nope"], check=False)
-    assert p.returncode != 0 and "Pass --env, one of: hopper" in p.stderr
+    assert p.returncode != 0 and "unknown env 'nope'. Choose one of: hopper" in p.stderr
+    with h5py.File(tmp_path / "d4rl.hdf5", "w") as h:  # D4RL's layout names no env: --at-least asks for --env
+        h["observations"], h["actions"] = np.zeros((6, 2), np.float32), np.zeros((6, 1), np.float32)
+        h["rewards"], h["terminals"] = np.ones(6, np.float32), np.array([0, 1, 0, 1, 0, 0], bool)
+        h["timeouts"] = np.zeros(6, bool)  # loaded: rows 0-4 (5 has no successor); 4 is the cut episode
+    p = run_cli(["-m", "datasets.info", str(tmp_path / "d4rl.hdf5"), "--at-least", "50"], check=False)
+    assert p.returncode != 0 and "no 'env' attribute" in p.stderr and "Pass --env, one of: hopper" in p.stderr
+    out = run_cli(["-m", "datasets.info", str(tmp_path / "d4rl.hdf5"), "--at-least", "0", "--env", "hopper"]).stdout
+    assert "scoring >= 0 (normalized): 2 of 2, holding 4 of their 4 transitions (100.0%)" in out
 
 
 # ---- bad input: one clear message each ----
