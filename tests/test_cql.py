@@ -154,7 +154,6 @@ def test_reward_range_uses_complete_episodes_only():
         cql.normalize_rewards({"rewards": rewards[:3], "terminals": terminals[:3], "timeouts": timeouts[:3]}, 3)
 
 
-
 def test_reward_range_counts_full_length_episodes_of_an_original_d4rl_file(tmp_path):
     """Original D4RL layout (no next_observations), time limit 4: the loader drops each timeout step, so the two
     full-length episodes keep 3 rows each and still count; the 2-step one closed by a timeout is a cut."""
@@ -169,6 +168,7 @@ def test_reward_range_counts_full_length_episodes_of_an_original_d4rl_file(tmp_p
     data = cql.load_hdf5(tmp_path / "d4rl.hdf5")
     assert data["attrs"]["timeout_step_dropped"]
     np.testing.assert_array_equal(cql.complete_episode_returns(data, max_episode_steps=4), [3, 6])
+
 
 @pytest.mark.parametrize("dataset, expected", [("medium", True), ("medium-replay", False)])
 def test_reward_rescaling_default_follows_corl_per_task(tiny_dataset, tmp_path, dataset, expected):
