@@ -276,7 +276,7 @@ def main(args: Args) -> dict:
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.lr, fused=True)
     vae_opt = torch.optim.Adam(vae.parameters(), lr=args.lr, fused=True)
     run = Run("bcq", args)
-    run.write_config(device)
+    run.write_config(device, data)
 
     def update(step: int) -> dict:
         obs, actions, rewards, next_obs, dones = batches.sample(args.batch_size)
@@ -488,7 +488,9 @@ def load_data(args) -> dict:
         args.env = args.env or "hopper"
         if args.dataset_path is None and args.dataset not in KINDS:
             raise DataError(f"unknown dataset '{args.dataset}'; choose one of {', '.join(KINDS)}.")
-        data = load_hdf5(args.dataset_path or dataset_path(args))
+        path = Path(args.dataset_path or dataset_path(args))
+        data = load_hdf5(path)
+        data["attrs"] |= {"file": str(path), "file_sha256": file_sha256(path)}  # config.json records which bytes
     env = make_env(args.env)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
@@ -544,6 +546,45 @@ def evaluate(env_name: str, act, episodes: int, seed: int, obs_mean, obs_std, de
     return returns, lengths
 
 
+def file_sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def platform_record() -> dict:
+    """What the numbers depend on besides the code and the seed: package versions, the CPU and its vector
+    features, numpy's BLAS. BLAS picks its float32 kernels by CPU, so a dataset build or a run gives the same
+    bytes again only where this record is the same. Built files carry it as `built_with_*` attributes."""
+    import importlib.metadata
+    import platform
+
+    def version(name: str) -> str:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    record = {"python": platform.python_version()}
+    record |= {name: version(name) for name in ("numpy", "torch", "gymnasium", "mujoco", "h5py")}
+    cpu = {"model name": platform.processor() or platform.machine(), "flags": ""}
+    if Path("/proc/cpuinfo").exists():  # Linux: the first CPU's entry
+        first = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
+        cpu |= dict(map(str.strip, line.split(":", 1)) for line in first.splitlines() if ":" in line)
+    features = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in cpu["flags"].split()]
+    record["cpu"] = f"{cpu['model name']} ({' '.join(features) or 'no avx2'})"
+    try:
+        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        record["blas"] = f"{blas.get('name')} {blas.get('version')}"
+    except (TypeError, KeyError, AttributeError):
+        record["blas"] = "unknown"
+    return record
+
+
 def atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
@@ -573,14 +614,18 @@ class Run:
             self.wandb = wandb.init(project=args.wandb_project, entity=args.wandb_entity, config=vars(args),
                                     name=self.dir.name, dir=str(self.dir))
 
-    def write_config(self, device: torch.device) -> None:
+    def write_config(self, device: torch.device, data: dict) -> None:
+        """The options, the code's commit, the machine (`platform`) and the data: the file's attributes (how it
+        was built, and where) with its path and sha256, so two runs can be checked to have trained on the same bytes."""
         try:
             commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
         except OSError:
             commit = ""
         dev = torch.cuda.get_device_name(device) if device.type == "cuda" else (os.uname().machine + " cpu")
+        data_record = {k: (v.item() if hasattr(v, "item") else v) for k, v in data["attrs"].items()}
         cfg = vars(self.args) | {"algo": self.algo, "git_commit": commit, "torch": torch.__version__, "device_name": dev,
-                                 "threads": torch.get_num_threads()}
+                                 "threads": torch.get_num_threads(), "platform": platform_record(),
+                                 "data_file": data_record}
         atomic_write(self.dir / "config.json", json.dumps(cfg, indent=1, default=str))
 
     def wall(self) -> float:

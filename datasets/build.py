@@ -19,7 +19,9 @@ Actions are sampled from the stochastic policy, as D4RL did. `terminals` mark tr
 not shipped: the SAC run's replay buffer up to the medium checkpoint is reproduced by rolling out
 the snapshots saved along that run, each for the share of env steps it stands for (uniform random
 actions for SAC's first `start_steps`). `medium-expert` is D4RL's stitching: medium cut at its last
-complete episode, then expert. Output is deterministic for a seed (same bytes).
+complete episode, then expert. Output is deterministic for a seed (same bytes) on one machine and
+package set: the policies' float32 arithmetic (BLAS, numpy's SIMD tanh/exp) differs between CPUs, and a
+rollout amplifies a last-bit difference, so each file records where it was built (`built_with_*`).
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .envs import ENVS, MAZE_KINDS, NOISY_KINDS, POLICY_DIR, check_env, check_kind, data_dir, make_env, normalized_score
+from .load import platform_record
 from .policy import NumpyActor, sha256
 from .progress import progress
 
@@ -135,6 +138,9 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
     rng = np.random.default_rng(seed)
     attrs = {"env": env, "env_id": ENVS[env][0], "dataset": kind, "seed": seed, "builder_version": BUILDER_VERSION,
              "recipe_version": RECIPE_VERSION[kind]}
+    # what the bytes depend on besides the recipe and seed (float32 kernels differ between CPUs); not part of
+    # `--check`: a file from another machine is the same recipe, and rebuilding it here need not match it
+    attrs |= {f"built_with_{k}": v for k, v in platform_record().items()}
     policies = []
 
     def actor_for(role: str | dict):

@@ -1,8 +1,8 @@
 """The loader shared with the algorithm scripts: our files, original D4RL HDF5 files, Minari datasets.
 
-`DataError`, `load_hdf5` and `load_minari` are copies of the same functions in the shared helpers block
-of algorithms/*.py (the scripts import nothing from the repository); tests/test_helpers.py checks the
-copies are identical.
+`DataError`, `load_hdf5`, `load_minari` and `platform_record` are copies of the same functions in the
+shared helpers block of algorithms/*.py (the scripts import nothing from the repository);
+tests/test_helpers.py checks the copies are identical. The builder records `platform_record()` in each file.
 """
 from __future__ import annotations
 
@@ -78,3 +78,32 @@ def load_minari(dataset_id: str) -> dict:
            for k, v in parts.items()}
     env_id = ds.spec.env_spec.id if ds.spec.env_spec is not None else ""
     return out | {"attrs": {"minari_id": dataset_id, "env_id": env_id, "env_spec": str(ds.spec.env_spec)}}
+
+
+def platform_record() -> dict:
+    """What the numbers depend on besides the code and the seed: package versions, the CPU and its vector
+    features, numpy's BLAS. BLAS picks its float32 kernels by CPU, so a dataset build or a run gives the same
+    bytes again only where this record is the same. Built files carry it as `built_with_*` attributes."""
+    import importlib.metadata
+    import platform
+
+    def version(name: str) -> str:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    record = {"python": platform.python_version()}
+    record |= {name: version(name) for name in ("numpy", "torch", "gymnasium", "mujoco", "h5py")}
+    cpu = {"model name": platform.processor() or platform.machine(), "flags": ""}
+    if Path("/proc/cpuinfo").exists():  # Linux: the first CPU's entry
+        first = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
+        cpu |= dict(map(str.strip, line.split(":", 1)) for line in first.splitlines() if ":" in line)
+    features = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in cpu["flags"].split()]
+    record["cpu"] = f"{cpu['model name']} ({' '.join(features) or 'no avx2'})"
+    try:
+        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        record["blas"] = f"{blas.get('name')} {blas.get('version')}"
+    except (TypeError, KeyError, AttributeError):
+        record["blas"] = "unknown"
+    return record

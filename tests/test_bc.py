@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from datasets.policy import sha256
 from tests.conftest import REPO, run_cli
 
 SPEC = importlib.util.spec_from_file_location("bc_script", REPO / "algorithms" / "bc.py")
@@ -60,6 +61,11 @@ def test_cli_writes_the_documented_files(tiny_dataset, tmp_path):
     assert d.name.startswith(f"bc__hopper-{data.stem}__s0__")
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["total_steps"] == 300 and cfg["torch"] == torch.__version__ and "git_commit" in cfg and "device_name" in cfg
+    # which bytes it trained on, built where, and the machine it ran on (float32 kernels differ between CPUs)
+    assert cfg["data_file"]["file"] == str(data) and cfg["data_file"]["file_sha256"] == sha256(data)
+    assert cfg["data_file"]["dataset"] == "medium" and cfg["data_file"]["built_with_numpy"] == np.__version__
+    assert cfg["platform"]["numpy"] == np.__version__ and cfg["platform"]["torch"] == torch.__version__
+    assert {"python", "gymnasium", "mujoco", "cpu", "blas"} <= set(cfg["platform"])
     metrics = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
     evals = [m for m in metrics if "eval/normalized_score" in m]
     assert [m["step"] for m in evals] == [150, 300]

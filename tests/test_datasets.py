@@ -34,9 +34,11 @@ def test_every_kind_builds_with_d4rl_layout(tiny_dataset, kind):
         term, tout = f["terminals"][()], f["timeouts"][()]
         obs, nobs = f["observations"][()], f["next_observations"][()]
     for key in ("env", "env_id", "dataset", "seed", "behaviour_policy", "n_transitions", "behaviour_return_mean",
-                "behaviour_normalized_score", "builder_version"):
+                "behaviour_normalized_score", "builder_version", "built_with_numpy", "built_with_mujoco",
+                "built_with_cpu", "built_with_blas"):
         assert key in attrs, key
     assert attrs["dataset"] == kind and attrs["env_id"] == env_id and attrs["n_transitions"] == n
+    assert attrs["built_with_numpy"] == np.__version__
     assert not (term & tout).any(), "a step is either a termination or a time-limit end"
     assert term[-1] or tout[-1], "the data ends on an episode boundary"
     # inside an episode s' is the next step's s; across a boundary it is not

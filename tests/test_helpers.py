@@ -32,7 +32,7 @@ def function_sources(text: str) -> dict[str, str]:
 def test_datasets_loader_is_the_helpers_loader():
     block = function_sources(helpers_block(REPO / "algorithms" / "bc.py").split("\n", 1)[1].rsplit("\n", 1)[0])
     loader = function_sources((REPO / "datasets" / "load.py").read_text())
-    for name in ("DataError", "load_hdf5", "load_minari"):
+    for name in ("DataError", "load_hdf5", "load_minari", "platform_record"):
         assert loader[name] == block[name], f"datasets/load.py:{name} differs from the scripts' helpers block"
 
 
