@@ -211,6 +211,7 @@ def test_episodes_at_least_counts_complete_episodes():
     assert (e["episodes"], e["at_least"], e["transitions"], e["transitions_at_least"]) == (3, 2, 9, 7)
     assert e["best"] == pytest.approx(60.0, abs=1e-3)
     assert episodes_at_least(data, "hopper", 0, max_episode_steps=3)["at_least"] == 3
+    assert episodes_at_least(data, "hopper", e["best"], max_episode_steps=3)["at_least"] == 1  # "at least": >=
     # an original D4RL file's full-length episodes hold one row less: with a limit of 4 they still count
     assert episodes_at_least({**data, "attrs": {"timeout_step_dropped": True}}, "hopper", 0, 4)["episodes"] == 3
     assert episodes_at_least(data, "hopper", 0, 4)["episodes"] == 2  # only the terminal one and the 4-row one
