@@ -20,8 +20,8 @@ not shipped: the SAC run's replay buffer up to the medium checkpoint is reproduc
 the snapshots saved along that run, each for the share of env steps it stands for (uniform random
 actions for SAC's first `start_steps`). `medium-expert` is D4RL's stitching: medium cut at its last
 complete episode, then expert. Output is deterministic for a seed (same bytes) on one machine and
-package set: the policies' float32 arithmetic (BLAS, numpy's SIMD tanh/exp) differs between CPUs, and a
-rollout amplifies a last-bit difference, so each file records where it was built (`built_with_*`).
+package set: the policies' float32 matrix products go through BLAS, which picks its kernel by CPU, and a
+rollout grows a last-bit difference into other episodes, so each file records where it was built (`built_with_*`).
 """
 from __future__ import annotations
 
