@@ -394,12 +394,14 @@ def platform_record() -> dict:
         first = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
         cpu |= dict(map(str.strip, line.split(":", 1)) for line in first.splitlines() if ":" in line)
     features = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in cpu["flags"].split()]
-    record["cpu"] = f"{cpu['model name']} ({' '.join(features) or 'no avx2'})"
+    record["cpu"] = cpu["model name"] + (f" ({' '.join(features) or 'no avx2'})" if cpu["flags"] else "")
     try:
         blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
         record["blas"] = f"{blas.get('name')} {blas.get('version')}"
     except (TypeError, KeyError, AttributeError):
         record["blas"] = "unknown"
+    overrides = ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "NPY_ENABLE_CPU_FEATURES")  # kernels forced by hand
+    record["kernel_overrides"] = " ".join(f"{k}={os.environ[k]}" for k in overrides if k in os.environ) or "none"
     return record
 
 
@@ -433,14 +435,16 @@ class Run:
                                     name=self.dir.name, dir=str(self.dir))
 
     def write_config(self, device: torch.device, data: dict) -> None:
-        """The options, the code's commit, the machine (`platform`) and the data: the file's attributes (how it
-        was built, and where) with its path and sha256, so two runs can be checked to have trained on the same bytes."""
+        """The options, the code's commit, the machine (`platform`) and the data: the file's attributes (how and
+        where it was built) with its path and sha256: runs whose sha256 agree trained on the same bytes. A resumed
+        run rewrites it (the last sitting's commit and machine)."""
         try:
             commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
         except OSError:
             commit = ""
         dev = torch.cuda.get_device_name(device) if device.type == "cuda" else (os.uname().machine + " cpu")
-        data_record = {k: (v.item() if hasattr(v, "item") else v) for k, v in data["attrs"].items()}
+        data_record = {k: (v.decode(errors="replace") if isinstance(v, bytes)  # h5py: numpy scalars, arrays, bytes
+                           else v.tolist() if hasattr(v, "tolist") else v) for k, v in data["attrs"].items()}
         cfg = vars(self.args) | {"algo": self.algo, "git_commit": commit, "torch": torch.__version__, "device_name": dev,
                                  "threads": torch.get_num_threads(), "platform": platform_record(),
                                  "data_file": data_record}

@@ -6,6 +6,7 @@ tests/test_helpers.py checks the copies are identical. The builder records `plat
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -100,10 +101,12 @@ def platform_record() -> dict:
         first = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
         cpu |= dict(map(str.strip, line.split(":", 1)) for line in first.splitlines() if ":" in line)
     features = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in cpu["flags"].split()]
-    record["cpu"] = f"{cpu['model name']} ({' '.join(features) or 'no avx2'})"
+    record["cpu"] = cpu["model name"] + (f" ({' '.join(features) or 'no avx2'})" if cpu["flags"] else "")
     try:
         blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
         record["blas"] = f"{blas.get('name')} {blas.get('version')}"
     except (TypeError, KeyError, AttributeError):
         record["blas"] = "unknown"
+    overrides = ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "NPY_ENABLE_CPU_FEATURES")  # kernels forced by hand
+    record["kernel_overrides"] = " ".join(f"{k}={os.environ[k]}" for k in overrides if k in os.environ) or "none"
     return record
