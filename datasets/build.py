@@ -19,9 +19,11 @@ Actions are sampled from the stochastic policy, as D4RL did. `terminals` mark tr
 not shipped: the SAC run's replay buffer up to the medium checkpoint is reproduced by rolling out
 the snapshots saved along that run, each for the share of env steps it stands for (uniform random
 actions for SAC's first `start_steps`). `medium-expert` is D4RL's stitching: medium cut at its last
-complete episode, then expert. Output is deterministic for a seed (same bytes) on one machine and
-package set: the policies' float32 matrix products go through BLAS, which picks its kernel by CPU, and a
-rollout grows a last-bit difference into other episodes, so each file records where it was built (`built_with_*`).
+complete episode, then expert. Output is deterministic for a seed (same bytes) for one package set.
+The policy's forward pass adds its products in a fixed order without BLAS (builder 3; BLAS picks its
+kernel, and so the order of each sum, by CPU, and a rollout grows a last-bit difference into other
+episodes), so the actions should not depend on the CPU; MuJoCo and numpy's float64 tanh/exp are the
+remaining places where they could. Each file records where it was built (`built_with_*`).
 """
 from __future__ import annotations
 
@@ -38,12 +40,14 @@ from .load import platform_record
 from .policy import NumpyActor, sha256
 from .progress import progress
 
-BUILDER_VERSION = "2"
+BUILDER_VERSION = "3"  # 3: the behaviour policy's forward pass without BLAS (datasets/policy.py)
 DEFAULT_SIZE = 1_000_000
 # What a file of each kind is made of changes rarely; when it does, that kind's recipe version goes up
-# and files built by an older recipe are stale (`--check`). 2: the noisy kinds became BRAC's mixture.
-RECIPE_VERSION = {"random": 1, "medium": 1, "expert": 1, "medium-replay": 1, "medium-expert": 1,
-                  "pure": 1, "eps-1": 2, "eps-3": 2, "gauss-1": 2, "gauss-3": 2, "maze2d": 1, "crossing": 1}
+# and files built by an older recipe are stale (`--check`). The noisy kinds became BRAC's mixture
+# (eps/gauss 2), then every kind that rolls out a policy moved to its BLAS-free forward pass (+1):
+# the same recipe and seed now give the same actions on any CPU, and other bytes than before.
+RECIPE_VERSION = {"random": 1, "medium": 2, "expert": 2, "medium-replay": 2, "medium-expert": 2,
+                  "pure": 2, "eps-1": 3, "eps-3": 3, "gauss-1": 3, "gauss-3": 3, "maze2d": 1, "crossing": 1}
 NOISY_MIX = {"brac": (0.2, 0.4, 0.4), "none": (0.0, 0.0, 1.0)}  # uniform random, pi_p, noisy pi_p
 # the shipped roles each kind rolls out (medium-replay: the replay snapshots)
 KIND_ROLES = {"random": [], "medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"]}
@@ -138,8 +142,8 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
     rng = np.random.default_rng(seed)
     attrs = {"env": env, "env_id": ENVS[env][0], "dataset": kind, "seed": seed, "builder_version": BUILDER_VERSION,
              "recipe_version": RECIPE_VERSION[kind]}
-    # what the bytes depend on besides the recipe and seed (float32 kernels differ between CPUs); not part of
-    # `--check`: a file from another machine is the same recipe, and rebuilding it here need not match it
+    # what the bytes could depend on besides the recipe and seed (package versions; the CPU, for what the
+    # forward pass does not pin down); not part of `--check`: a file from another machine is the same recipe
     attrs |= {f"built_with_{k}": v for k, v in platform_record().items()}
     policies = []
 

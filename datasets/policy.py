@@ -2,6 +2,14 @@
 
 Checkpoints are .npz files of float16 weights (small to ship); rollouts run in float32.
 Keys: w0 b0 w1 b1 (hidden), w_mu b_mu, w_logstd b_logstd (heads).
+
+The forward pass does not use BLAS, so a build is the same bytes on any CPU's BLAS kernel: a matrix
+product through numpy's BLAS (OpenBLAS) takes its kernel, and with it the order of each sum, from the
+CPU, and a rollout grows one last-bit difference in an action into different episodes. `dense` forms
+every product x_i * w_ij exactly rounded in float32 and adds them in input order (i = 0, 1, ...), the
+same operations on every machine; tanh and exp are taken in float64 and rounded to float32, so a
+library's last-bit error in them moves a float32 result only where it lies within that error of a
+rounding boundary. About 25% slower than the BLAS product at batch 1 (measured in the README).
 """
 from __future__ import annotations
 
@@ -19,7 +27,7 @@ class NumpyActor:
         missing = [k for k in KEYS if k not in params]
         if missing:
             raise ValueError(f"policy checkpoint lacks {missing}")
-        self.p = {k: np.asarray(params[k], dtype=np.float32) for k in KEYS}
+        self.p = {k: np.ascontiguousarray(params[k], dtype=np.float32) for k in KEYS}  # C order: see dense()
         self.obs_dim = self.p["w0"].shape[0]
         self.act_dim = self.p["w_mu"].shape[1]
 
@@ -29,18 +37,38 @@ class NumpyActor:
             return cls({k: f[k] for k in f.files})
 
     def dist(self, obs: np.ndarray):
-        h = np.maximum(obs.astype(np.float32) @ self.p["w0"] + self.p["b0"], 0.0)
-        h = np.maximum(h @ self.p["w1"] + self.p["b1"], 0.0)
-        mu = h @ self.p["w_mu"] + self.p["b_mu"]
-        log_std = np.clip(h @ self.p["w_logstd"] + self.p["b_logstd"], LOG_STD_MIN, LOG_STD_MAX)
+        x = obs.astype(np.float32)
+        h = np.maximum(dense(x, self.p["w0"], self.p["b0"]), 0.0)
+        h = np.maximum(dense(h, self.p["w1"], self.p["b1"]), 0.0)
+        mu = dense(h, self.p["w_mu"], self.p["b_mu"])
+        log_std = np.clip(dense(h, self.p["w_logstd"], self.p["b_logstd"]), LOG_STD_MIN, LOG_STD_MAX)
         return mu, log_std
 
     def act(self, obs: np.ndarray, rng: np.random.Generator | None, deterministic: bool = False):
         """a = tanh(mu + std * eps), eps ~ N(0, I); deterministic: tanh(mu)."""
         mu, log_std = self.dist(obs)
         if deterministic or rng is None:
-            return np.tanh(mu)
-        return np.tanh(mu + np.exp(log_std) * rng.standard_normal(mu.shape).astype(np.float32))
+            return tanh32(mu)
+        return tanh32(mu + exp32(log_std) * rng.standard_normal(mu.shape).astype(np.float32))
+
+
+def dense(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x @ w + b in float32 without BLAS: the products x_i * w_ij summed in input order, then + b.
+
+    The products are laid out in C order, so the summed axis is not the innermost one in memory: numpy
+    then adds one input row at a time (vector lanes run across outputs), never pairwise, and the order
+    does not depend on the CPU's vector width. (With the input axis innermost, e.g. a Fortran-order w,
+    numpy would sum pairwise in blocks.) tests/test_datasets.py checks it against a plain loop."""
+    products = np.multiply(x[..., :, None], w, order="C")  # (..., in, out), each exactly rounded
+    return np.add.reduce(products, axis=-2) + b
+
+
+def tanh32(x: np.ndarray) -> np.ndarray:
+    return np.tanh(x.astype(np.float64)).astype(np.float32)
+
+
+def exp32(x: np.ndarray) -> np.ndarray:
+    return np.exp(x.astype(np.float64)).astype(np.float32)
 
 
 def save_actor(path: str | Path, params: dict[str, np.ndarray]) -> None:

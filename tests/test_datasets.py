@@ -302,7 +302,7 @@ def test_stale_files_are_told_apart(tiny_dataset, tmp_path):
     assert "noisy mix is 'brac'" in stale_reason(path, "hopper", "eps-1", noisy_mix="none")
     with h5py.File(path, "a") as f:
         f.attrs["recipe_version"] = 1  # the single-policy eps-1 of builder version 1
-    assert "built by recipe 1 of 'eps-1'; the builder is at 2" in stale_reason(path, "hopper", "eps-1")
+    assert "built by recipe 1 of 'eps-1'; the builder is at 3" in stale_reason(path, "hopper", "eps-1")
     medium = tmp_path / "medium.hdf5"
     medium.write_bytes(tiny_dataset("hopper", "medium").read_bytes())
     assert stale_reason(medium, "hopper", "medium") is None
@@ -315,6 +315,39 @@ def test_stale_files_are_told_apart(tiny_dataset, tmp_path):
     assert "not a readable HDF5 file" in stale_reason(tmp_path / "bad.hdf5", "hopper", "medium")
     p = run_cli(["-m", "datasets.build", "--env", "hopper", "--dataset", "medium", "--check", str(medium)], check=False)
     assert p.returncode == 3 and p.stdout.startswith("stale:")
+
+
+def test_policy_forward_adds_its_products_in_input_order():
+    from datasets.policy import NumpyActor, dense
+
+    actor = NumpyActor.load(POLICY_DIR / "hopper" / "actor_0100000.npz")  # hopper's medium policy
+    rng = np.random.default_rng(0)
+    for key in ("w0", "w1", "w_mu"):
+        w, b = actor.p[key], actor.p["b" + key[1:]]
+        for shape in [(w.shape[0],), (3, w.shape[0])]:
+            x = rng.standard_normal(shape).astype(np.float32)
+            expected = np.zeros(shape[:-1] + (w.shape[1],), np.float32)
+            for i in range(w.shape[0]):  # the order the docstring promises, one float32 rounding per step
+                expected = expected + x[..., i:i + 1] * w[i]
+            expected = expected + b
+            for layout in (w, np.asfortranarray(w)):  # a Fortran-order w would make numpy sum pairwise
+                assert np.array_equal(dense(x, layout, b), expected)
+            np.testing.assert_allclose(dense(x, w, b), x @ w + b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="OpenBLAS x86 kernel names")
+def test_built_actions_do_not_depend_on_the_blas_kernel(tmp_path):
+    """With the BLAS product, forcing another OpenBLAS kernel changed hopper-medium's actions within 2000
+    steps (by up to 0.06 on an AMD EPYC); the builder's forward pass uses no BLAS."""
+    actions = {}
+    for kernel in ("", "Nehalem", "Sandybridge"):
+        out = tmp_path / f"medium-{kernel or 'default'}.hdf5"
+        run_cli(["-m", "datasets.build", "--env", "hopper", "--dataset", "medium", "--size", "2000", "--quiet",
+                 "--out", str(out)], env={"OPENBLAS_CORETYPE": kernel} if kernel else None)
+        with h5py.File(out) as f:
+            actions[kernel] = f["actions"][()]
+            assert not kernel or f"OPENBLAS_CORETYPE={kernel}" in f.attrs["built_with_kernel_overrides"]
+    assert np.array_equal(actions[""], actions["Nehalem"]) and np.array_equal(actions[""], actions["Sandybridge"])
 
 
 def test_expert_is_the_best_fresh_evaluation_of_the_top_logged_snapshots():
