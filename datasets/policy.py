@@ -9,7 +9,7 @@ CPU, and a rollout grows one last-bit difference in an action into different epi
 every product x_i * w_ij exactly rounded in float32 and adds them in input order (i = 0, 1, ...), the
 same operations on every machine; tanh and exp are taken in float64 and rounded to float32, so a
 library's last-bit error in them moves a float32 result only where it lies within that error of a
-rounding boundary. About 25% slower than the BLAS product at batch 1 (measured in the README).
+rounding boundary. A 100k hopper medium build took 27.3 s against 26.5 s with the BLAS product (README).
 """
 from __future__ import annotations
 
