@@ -27,7 +27,7 @@ class NumpyActor:
         missing = [k for k in KEYS if k not in params]
         if missing:
             raise ValueError(f"policy checkpoint lacks {missing}")
-        self.p = {k: np.ascontiguousarray(params[k], dtype=np.float32) for k in KEYS}  # C order: see dense()
+        self.p = {k: np.asarray(params[k], dtype=np.float32) for k in KEYS}
         self.obs_dim = self.p["w0"].shape[0]
         self.act_dim = self.p["w_mu"].shape[1]
 
