@@ -11,8 +11,8 @@ g ~ p(g | s_t), and a low-level policy pi(a | s_t, g) that reaches it. Rolled ou
 steps, so at the crossing it may continue along either family: from S_A it sometimes ends at G_B, which no
 demonstration shows. Stage 2 runs it from S_A, keeps the rollouts that end at G_B, and trains a goal-conditioned
 policy on them and the demonstrations (each with the goal it reached), which then solves S_A -> G_B on purpose.
-    stage 1:  min ||D(s_t, z) - s_{t+H}||^2 + KL(q(z | s_t, s_{t+H}) || p(z)),  z ~ q    (planner, a beta-ELBO:
-                                                                MSE mean over dims, KL summed over latents)
+    stage 1:  min ||(D(s_t, z) - s_{t+H}) / sigma||^2 + beta KL(q(z | s_t, s_{t+H}) || p(z)),  z ~ q  (planner:
+                                           error mean over dims in data stds sigma, KL summed over latents)
               min E ||pi(s_t, s_{t+H}) - a_t||^2                                            (subgoal BC)
     stage 2:  min E_{D_demo u D_rollouts(S_A -> G_B)} ||pi(s_t, goal) - a_t||^2               (goal BC)
 Setting: PointMaze, kind `crossing` of datasets/maze.py: on pointmaze-medium task A runs from cell (2, 6) to (2, 1),
@@ -20,25 +20,26 @@ task B from (1, 5) to (1, 2), both along one corridor (2, 5) ... (2, 2) in the s
 Episodes end within 0.45 of the goal (success, reward 1) or after 600 steps, so the return is the success, and a
 task's normalised score is 100 * (success - random) / (controller - random), both measured on that task (TASK_REFS).
 Defaults (robomimic HBC / GL / BC unless said): H 10, latent 16, planner MLPs 300-400 (ReLU), a deterministic
-decoder, KL weight 1, a fixed N(0, I) prior (`--prior gmm`: a learned state-conditioned mixture of 10, the
-multimodal prior the paper credits, with robomimic's one-sample KL); the subgoal is the full state (x, y, vx, vy),
-clipped at the episode's last state; the low-level policy is trained on s_{t+k}, the end of the H-step window its
-step falls in, k uniform in 1..H (HBC's RNN sees one subgoal per window; `--policy-subgoal fixed`: s_{t+H}); Adam
-1e-4, batch 100, no weight decay, every network stepped on every batch.
+decoder, a fixed N(0, I) prior (`--prior gmm`: a learned state-conditioned mixture of 10, the multimodal prior the
+paper credits, with robomimic's one-sample KL); the subgoal is the full state (x, y, vx, vy), clipped at the
+episode's last state; the low-level policy is trained on s_{t+k}, the end of the H-step window its step falls in, k
+uniform in 1..H (HBC's RNN sees one subgoal per window; `--policy-subgoal fixed`: s_{t+H}); Adam 1e-4, batch 100.
 Departures:
+  - the reconstruction error is in units of the data's std per subgoal dimension, and beta = 0.01: at robomimic's
+    raw error and beta = 1 (`--subgoal-scale none --kl-weight 1`, which its code says to tune per setting) the
+    latent carries nothing here and the planner proposes one future where the data has two (results page);
   - the low-level and goal-conditioned policies are deterministic tanh MLPs 400-400 (the width of HBC's LSTM); HBC's
     BC-RNN actor: `--low-level lstm` (a 2-layer LSTM 400 over H-step windows, then `--policy-hidden 1024 1024`);
   - 20k stage-1 and 10k stage-2 steps (`--total-steps`, `--stage2-steps`; robomimic trains 2000 epochs x 100);
-  - stage 2 draws half of each batch from the kept rollouts (`--stage2-rollout-fraction`), so the few successes are
-    not drowned by the demonstrations;
+  - stage 2 draws half of each batch from the kept rollouts (`--stage2-rollout-fraction`), lest they be drowned;
   - goal-conditioned training (gcbc, stage 2) uses only the episodes that reached their goal; stage 1 uses all;
   - `--prior gmm` learns its mixture weights and conditions on the state (robomimic's GMM prior: uniform weights, no
     state); log-variances are clamped to [-8, 30] everywhere (robomimic: inside its GMM KL only);
   - stage-1 rollouts use no action noise (the policy's stochasticity is the planner's);
   - the baseline `gcbc` (stage 2's network on the demonstrations alone) trains in the same run on stage 1's batches.
-Outputs: `final_normalized_score` is stage 2's on the held-out task; evaluations during stage 1 report stage 1's
-there, so `best_normalized_score` may be a stage-1 figure; the stage-2 rollouts run inside the first stage-2 update
-(their time is in `updates_per_s`). Results: benchmark/results/gti.md.
+Outputs: `final_normalized_score` is stage 2's on the held-out task (stage 1's in earlier evaluations, so
+`best_normalized_score` may be stage 1's); `train/kl_dim<i>`: each latent's KL (N(0, I) prior); the stage-2
+rollouts run inside the first stage-2 update (their time is in `updates_per_s`). Results: benchmark/results/gti.md.
 Data convention: actions and states only; no bootstrapping (episode ends only delimit subgoal windows).
 
     python algorithms/gti.py --env pointmaze-medium
@@ -62,8 +63,11 @@ class Args:
     """planner cVAE latent size"""
     planner_hidden: tuple[int, ...] = (300, 400)
     """widths of the planner's encoder, decoder and (gmm) prior MLPs"""
-    kl_weight: float = 1.0
-    """weight of the KL term of the planner's ELBO"""
+    kl_weight: float = 0.01
+    """weight of the KL term of the planner's ELBO (robomimic: 1.0, at which the latent carries nothing here)"""
+    subgoal_scale: str = "std"
+    """std: the reconstruction error of each subgoal dimension in units of the data's std of it; none: raw
+    (robomimic)"""
     prior: str = "gaussian"
     """gaussian: a fixed N(0, I) (robomimic's default); gmm: a learned mixture p(z | s) of --prior-modes Gaussians"""
     prior_modes: int = 10
@@ -181,6 +185,7 @@ class SubgoalPlanner(nn.Module):
         if prior not in ("gaussian", "gmm"):
             raise SystemExit(f"error: unknown --prior '{prior}'; choose gaussian or gmm.")
         self.latent_dim, self.prior, self.modes = latent_dim, prior, modes
+        self.register_buffer("subgoal_scale", torch.ones(state_dim))  # per-dim divisor of the reconstruction error
         self.encoder = mlp(2 * state_dim, hidden, 2 * latent_dim)
         self.decoder = mlp(state_dim + latent_dim, hidden, state_dim)
         if prior == "gmm":  # K means, K log-variances and K mixture logits per state
@@ -219,19 +224,23 @@ def gaussian_log_prob(z, mean, logvar):
 
 
 def planner_loss(planner: SubgoalPlanner, state, subgoal, kl_weight: float):
-    """-ELBO = ||D(s, z) - g||^2 (mean over dims, robomimic) + kl_weight * KL(q(z | s, g) || p(z | s)).
-    N(0, I) prior: the closed form KL = -1/2 sum(1 + logvar - mean^2 - exp(logvar)); gmm prior: the one-
-    sample estimate log q(z | s, g) - log sum_k w_k N(z; m_k, v_k) at the reparameterised z."""
+    """-ELBO = ||(D(s, z) - g) / sigma||^2 (mean over dims; sigma = planner.subgoal_scale, the data's std per
+    dimension, or 1: robomimic) + kl_weight * KL(q(z | s, g) || p(z | s)). N(0, I) prior: the closed form
+    KL = sum_d KL_d, KL_d = -1/2 (1 + logvar_d - mean_d^2 - exp(logvar_d)); gmm prior: the one-sample estimate
+    log q(z | s, g) - log sum_k w_k N(z; m_k, v_k) at the reparameterised z. Returns (loss, reconstruction, KL,
+    KL per latent dimension (gaussian prior; None for gmm))."""
     mean, logvar = planner.posterior(state, subgoal)
     z = mean + (0.5 * logvar).exp() * torch.randn_like(mean)
-    reconstruction = ((planner.decode(state, z) - subgoal) ** 2).mean()
+    reconstruction = (((planner.decode(state, z) - subgoal) / planner.subgoal_scale) ** 2).mean()
+    kl_per_dim = None
     if planner.prior == "gaussian":
-        kl = (-0.5 * (1 + logvar - mean ** 2 - logvar.exp()).sum(-1)).mean()
+        kl_per_dim = (-0.5 * (1 + logvar - mean ** 2 - logvar.exp())).mean(0)
+        kl = kl_per_dim.sum()
     else:
         p_mean, p_logvar, log_w = planner.prior_params(state)
         log_p = torch.logsumexp(log_w + gaussian_log_prob(z.unsqueeze(1), p_mean, p_logvar), -1)
         kl = (gaussian_log_prob(z, mean, logvar) - log_p).mean()
-    return reconstruction + kl_weight * kl, reconstruction, kl
+    return reconstruction + kl_weight * kl, reconstruction, kl, kl_per_dim
 
 
 def action_mse(policy: TanhPolicy, actions, *inputs, mask=None):
@@ -389,13 +398,15 @@ class GTITraining:
         """The planner's ELBO, the low-level policy's subgoal BC and gcbc's goal BC, on one batch of demonstrations."""
         args, demos, low_level = self.args, self.demos, self.nets["low_level"]
         state, goal, actions, planner_goal, policy_goal, reached = demos.sample(args.batch_size)
-        loss, reconstruction, kl = planner_loss(self.nets["planner"], state, planner_goal, args.kl_weight)
+        loss, reconstruction, kl, kl_per_dim = planner_loss(self.nets["planner"], state, planner_goal, args.kl_weight)
         losses = {"planner_loss": loss, "reconstruction": reconstruction, "kl": kl,
                   "low_level_loss": action_mse(low_level, actions, state, policy_goal) if args.low_level == "mlp"
                   else window_action_mse(low_level, *demos.sample_windows(args.batch_size)),
                   "gcbc_loss": action_mse(self.nets["gcbc"], actions, state, goal, mask=reached)}
         step_each(self.optimizers, losses, [("planner", "planner_loss"), ("low_level", "low_level_loss"),
                                             ("gcbc", "gcbc_loss")])
+        if kl_per_dim is not None:  # which latents carry information (a used one has KL well above 0)
+            losses |= {f"kl_dim{i}": v for i, v in enumerate(kl_per_dim.detach())}
         return losses
 
     def collect_stage2_rollouts(self) -> None:
@@ -471,6 +482,8 @@ def check_args(args: Args) -> None:
     if not 0 < args.stage2_steps < args.total_steps:
         raise SystemExit(f"error: --stage2-steps must be between 0 and --total-steps ({args.total_steps}), "
                          f"got {args.stage2_steps}.")
+    if args.subgoal_scale not in ("std", "none"):
+        raise SystemExit(f"error: unknown --subgoal-scale '{args.subgoal_scale}'; choose std or none.")
     if not 0.0 < args.stage2_rollout_fraction <= 1.0:
         raise SystemExit("error: --stage2-rollout-fraction must be in (0, 1].")
 
@@ -492,6 +505,8 @@ def main(args: Args) -> dict:
                      args.policy_subgoal)
     act_dim = data["actions"].shape[1]
     planner = SubgoalPlanner(STATE, args.latent_dim, args.planner_hidden, args.prior, args.prior_modes).to(device)
+    if args.subgoal_scale == "std":
+        planner.subgoal_scale.copy_(demos.next_state.std(0).clamp(min=1e-6))
     if args.low_level not in ("mlp", "lstm"):
         raise SystemExit(f"error: unknown --low-level '{args.low_level}'; choose mlp or lstm.")
     low_level = (TanhPolicy if args.low_level == "mlp" else RecurrentSubgoalPolicy)(

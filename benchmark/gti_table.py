@@ -9,11 +9,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from benchmark.grid import read_metrics
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "algorithms"))
+from gti import TASK_REFS  # noqa: E402  (the random policy's and the controller's success per task)
 
 POLICIES = {"gcbc": "goal-conditioned BC (demonstrations)", "stage1": "GTI stage 1 (planner + subgoal policy)",
             "stage2": "GTI stage 2 (goal-conditioned, + kept rollouts)"}
@@ -40,6 +45,9 @@ def table(run_dirs: list[Path]) -> str:
                   f"them stage 2), {cfg['eval_episodes']} episodes per policy and task, seeds "
                   f"{', '.join(str(json.loads((r / 'config.json').read_text())['seed']) for r in runs)}", "",
                   "| policy | " + " | ".join(TASKS.values()) + " |", "|---" * (len(TASKS) + 1) + "|"]
+        refs = TASK_REFS[cfg["env"]]
+        lines.append("| random (uniform actions; 100 episodes, the score's 0) | "
+                     + " | ".join(f"{100 * refs[task][0]:.0f} %" for task in TASKS) + " |")
         for key, name in POLICIES.items():
             cells = []
             for task in TASKS:
@@ -48,8 +56,8 @@ def table(run_dirs: list[Path]) -> str:
                 cells.append(f"{rates.mean():.0f} ± {rates.std():.0f} %" if len(rates) else "–")
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         kept = np.array([f[1].get("stage2/rollout_success", np.nan) for f in finals]) * 100
-        lines += ["", f"stage-1 rollouts from S_A that reached G_B (kept for stage 2): "
-                      f"{', '.join(f'{k:.1f} %' for k in kept)} (per seed)", ""]
+        lines += ["", f"stage-1 rollouts from S_A that reached G_B (kept for stage 2): {np.mean(kept):.1f} ± "
+                      f"{np.std(kept):.1f} % ({', '.join(f'{k:.1f} %' for k in kept)} per seed)", ""]
     return "\n".join(lines)
 
 

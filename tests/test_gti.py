@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from benchmark import gti_probe
+from datasets import maze as mz
 from tests.conftest import load_script, run_cli
 
 gti = load_script("gti")
@@ -17,26 +19,34 @@ def planner(prior="gaussian", modes=1):
     return gti.SubgoalPlanner(4, 3, (16,), prior, modes)
 
 
-def test_gaussian_kl_is_the_closed_form_and_reconstruction_the_mean_squared_error():
+def test_gaussian_kl_is_the_closed_form_per_dimension_and_reconstruction_the_scaled_squared_error():
     p = planner()
+    scale = torch.tensor([1.0, 2.0, 0.5, 4.0])
+    p.subgoal_scale.copy_(scale)
     state, subgoal = torch.randn(5, 4), torch.randn(5, 4)
     torch.manual_seed(1)
-    total, reconstruction, kl = gti.planner_loss(p, state, subgoal, kl_weight=0.5)
+    total, reconstruction, kl, kl_per_dim = gti.planner_loss(p, state, subgoal, kl_weight=0.5)
     mean, logvar = p.posterior(state, subgoal)
     q = torch.distributions.Normal(mean, (0.5 * logvar).exp())
-    expected_kl = torch.distributions.kl_divergence(q, torch.distributions.Normal(0.0, 1.0)).sum(-1).mean()
-    torch.testing.assert_close(kl, expected_kl)
+    expected_per_dim = torch.distributions.kl_divergence(q, torch.distributions.Normal(0.0, 1.0)).mean(0)
+    torch.testing.assert_close(kl_per_dim, expected_per_dim)
+    torch.testing.assert_close(kl, expected_per_dim.sum())
     torch.manual_seed(1)
     z = mean + (0.5 * logvar).exp() * torch.randn_like(mean)  # the same reparameterised sample
-    torch.testing.assert_close(reconstruction, ((p.decode(state, z) - subgoal) ** 2).mean())
+    error = p.decode(state, z) - subgoal
+    torch.testing.assert_close(reconstruction, ((error / scale) ** 2).mean())
     torch.testing.assert_close(total, reconstruction + 0.5 * kl)
+    p.subgoal_scale.fill_(1.0)  # --subgoal-scale none (robomimic): the plain mean squared error
+    torch.manual_seed(1)
+    torch.testing.assert_close(gti.planner_loss(p, state, subgoal, 0.5)[1], (error ** 2).mean())
 
 
 def test_gmm_kl_is_the_one_sample_estimate_and_one_mode_matches_its_gaussian():
     p = planner("gmm", modes=1)
     state, subgoal = torch.randn(6, 4), torch.randn(6, 4)
     torch.manual_seed(2)
-    _, _, kl = gti.planner_loss(p, state, subgoal, kl_weight=1.0)
+    _, _, kl, kl_per_dim = gti.planner_loss(p, state, subgoal, kl_weight=1.0)
+    assert kl_per_dim is None  # a mixture's KL does not split by dimension
     mean, logvar = p.posterior(state, subgoal)
     torch.manual_seed(2)
     z = mean + (0.5 * logvar).exp() * torch.randn_like(mean)
@@ -58,6 +68,23 @@ def test_gmm_prior_samples_come_from_its_modes():
     z = p.sample(torch.zeros(300, 4))
     assert torch.cdist(z, means).min(1).values.max() < 0.1  # log-variance clamped at -8: std 0.018
     assert len(torch.cdist(z, means).argmin(1).unique()) == 3  # all modes used (uniform weights)
+
+
+def test_the_default_planner_samples_both_futures_of_a_state_and_robomimics_collapses_to_their_mean():
+    """Every state has two futures, x + 1 and x - 1 (each with probability 1/2). Knowing which one saves 1/4 of
+    the reconstruction error per row (1 on x, mean over 4 dims) and costs the KL of about one bit (ln 2 = 0.69
+    nats): at robomimic's KL weight 1 the optimum ignores the latent and predicts the mean x; at the default
+    0.01 the latent carries the branch and the samples land on both futures."""
+    torch.manual_seed(0)
+    state = torch.randn(2000, 4)
+    subgoal = state + 0.05 * torch.randn(2000, 4)
+    subgoal[:, 0] += torch.randint(0, 2, (2000,)) * 2.0 - 1.0
+    for kl_weight, scale, shares in ((gti.Args.kl_weight, subgoal.std(0), (0.2, 0.8)), (1.0, None, (0.0, 0.01))):
+        p, _ = gti_probe.train_planner(state, subgoal, kl_weight, scale, 1500, hidden=(64, 64), lr=1e-3)
+        x = p.sample(torch.zeros(500, 4))[:, 0]
+        for branch in (x > 0.5, x < -0.5):  # the sample is one of the two futures
+            assert shares[0] <= branch.float().mean() <= shares[1], (kl_weight, branch.float().mean())
+    assert gti.Args.subgoal_scale == "std"
 
 
 def test_subgoals_are_h_steps_ahead_and_clipped_at_the_episode_end():
@@ -202,3 +229,31 @@ def test_cli_runs_the_recurrent_low_level_policy(tiny_dataset, tmp_path):
     assert all(0 <= stage1[f"train/{k}"] < float("inf") for k in ("low_level_loss", "reconstruction", "kl", "gcbc_loss"))
     assert 0 <= stage2["train/stage2_loss"] < float("inf")
     assert 0.0 <= next(r for r in records if "stage2/rollout_success" in r)["stage2/rollout_success"] <= 1.0
+
+
+@pytest.mark.slow
+def test_on_the_crossing_the_trained_planner_proposes_both_tasks_next_states_where_they_share_the_corridor():
+    """Stage 1's planner at the defaults (20k steps) on the built crossing (300 demonstrations per task), its
+    subgoals at states arriving in the corridor's exit cell from the south (benchmark.gti_probe: there the two
+    tasks' states are alike, a 5-NN classifier names the task 51% of the time, and their states 10 steps ahead are
+    not, 99%): each task's next states at least 20% of the samples."""
+    data, _ = mz.build_crossing("pointmaze-medium", np.random.default_rng(0), 0, episodes=300, quiet=True)
+    result = gti_probe.measure(data, gti_probe.configs()["default"])
+    assert result["A"] >= 0.2 and result["B"] >= 0.2, result
+
+
+def test_the_success_table_averages_each_policy_and_task_over_seeds_beside_the_random_policy(tmp_path):
+    from benchmark import gti_table
+    from tests.conftest import write_run
+
+    for seed, rate, kept in ((0, 1.0, 0.4), (1, 0.5, 0.2)):
+        run = write_run(tmp_path, f"gti__pointmaze-medium-crossing__s{seed}", "gti", ("pointmaze-medium", "crossing"),
+                        seed, [0.0, 50.0], prior="gaussian", stage2_steps=10, eval_episodes=2)
+        final = {"step": 20, "eval/normalized_score": 100 * rate} | {
+            f"eval/{policy}/{task}/success": rate for policy in gti_table.POLICIES for task in gti_table.TASKS}
+        with open(run / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({"step": 10, "stage2/rollout_success": kept}) + "\n" + json.dumps(final) + "\n")
+    text = gti_table.table([tmp_path])
+    assert "| random (uniform actions; 100 episodes, the score's 0) | 0 % | 1 % | 0 % |" in text
+    assert "| GTI stage 1 (planner + subgoal policy) | 75 ± 25 % | 75 ± 25 % | 75 ± 25 % |" in text
+    assert "(kept for stage 2): 30.0 ± 10.0 % (40.0 %, 20.0 % per seed)" in text
