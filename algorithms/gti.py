@@ -25,9 +25,9 @@ paper credits, with robomimic's one-sample KL); the subgoal is the full state (x
 episode's last state; the low-level policy is trained on s_{t+k}, the end of the H-step window its step falls in, k
 uniform in 1..H (HBC's RNN sees one subgoal per window; `--policy-subgoal fixed`: s_{t+H}); Adam 1e-4, batch 100.
 Departures:
-  - the reconstruction error is in units of the data's std per subgoal dimension, and beta = 0.01: at robomimic's
-    raw error and beta = 1 (`--subgoal-scale none --kl-weight 1`, which its code says to tune per setting) the
-    latent carries nothing here and the planner proposes one future where the data has two (results page);
+  - the reconstruction error in data stds per subgoal dimension (raw, it weighs positions and velocities by their
+    units) and beta = 0.01, so the KL leaves the latent room to carry which future follows a state (robomimic: raw
+    error, beta 1, which its code says to tune per setting: `--subgoal-scale none --kl-weight 1`);
   - the low-level and goal-conditioned policies are deterministic tanh MLPs 400-400 (the width of HBC's LSTM); HBC's
     BC-RNN actor: `--low-level lstm` (a 2-layer LSTM 400 over H-step windows, then `--policy-hidden 1024 1024`);
   - 20k stage-1 and 10k stage-2 steps (`--total-steps`, `--stage2-steps`; robomimic trains 2000 epochs x 100);
@@ -64,7 +64,7 @@ class Args:
     planner_hidden: tuple[int, ...] = (300, 400)
     """widths of the planner's encoder, decoder and (gmm) prior MLPs"""
     kl_weight: float = 0.01
-    """weight of the KL term of the planner's ELBO (robomimic: 1.0, at which the latent carries nothing here)"""
+    """weight of the KL term of the planner's ELBO (robomimic: 1.0)"""
     subgoal_scale: str = "std"
     """std: the reconstruction error of each subgoal dimension in units of the data's std of it; none: raw
     (robomimic)"""
@@ -506,7 +506,8 @@ def main(args: Args) -> dict:
     act_dim = data["actions"].shape[1]
     planner = SubgoalPlanner(STATE, args.latent_dim, args.planner_hidden, args.prior, args.prior_modes).to(device)
     if args.subgoal_scale == "std":
-        planner.subgoal_scale.copy_(demos.next_state.std(0).clamp(min=1e-6))
+        std = demos.next_state.std(0)
+        planner.subgoal_scale.copy_(torch.where(std > 1e-6, std, 1.0))  # a constant dimension keeps weight 1
     if args.low_level not in ("mlp", "lstm"):
         raise SystemExit(f"error: unknown --low-level '{args.low_level}'; choose mlp or lstm.")
     low_level = (TanhPolicy if args.low_level == "mlp" else RecurrentSubgoalPolicy)(

@@ -9,16 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from benchmark.grid import read_metrics
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "algorithms"))
-from gti import TASK_REFS  # noqa: E402  (the random policy's and the controller's success per task)
+from benchmark.gti_probe import load_gti
 
 POLICIES = {"gcbc": "goal-conditioned BC (demonstrations)", "stage1": "GTI stage 1 (planner + subgoal policy)",
             "stage2": "GTI stage 2 (goal-conditioned, + kept rollouts)"}
@@ -41,11 +37,13 @@ def table(run_dirs: list[Path]) -> str:
             continue
         cfg = json.loads((runs[0] / "config.json").read_text())
         finals = [last_records(r) for r in runs]
-        lines += [f"`{run_dir}`: prior {cfg['prior']}, {cfg['total_steps']:,} steps ({cfg['stage2_steps']:,} of "
+        planner = f"prior {cfg['prior']}, KL weight {cfg.get('kl_weight', 1.0)}, subgoal error " + (
+            "in data stds" if cfg.get("subgoal_scale", "none") == "std" else "raw")  # runs before the option: raw, 1
+        lines += [f"`{run_dir}`: {planner}, {cfg['total_steps']:,} steps ({cfg['stage2_steps']:,} of "
                   f"them stage 2), {cfg['eval_episodes']} episodes per policy and task, seeds "
                   f"{', '.join(str(json.loads((r / 'config.json').read_text())['seed']) for r in runs)}", "",
                   "| policy | " + " | ".join(TASKS.values()) + " |", "|---" * (len(TASKS) + 1) + "|"]
-        refs = TASK_REFS[cfg["env"]]
+        refs = load_gti().TASK_REFS[cfg["env"]]  # the random policy's and the controller's success per task
         lines.append("| random (uniform actions; 100 episodes, the score's 0) | "
                      + " | ".join(f"{100 * refs[task][0]:.0f} %" for task in TASKS) + " |")
         for key, name in POLICIES.items():

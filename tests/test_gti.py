@@ -72,18 +72,23 @@ def test_gmm_prior_samples_come_from_its_modes():
 
 def test_the_default_planner_samples_both_futures_of_a_state_and_robomimics_collapses_to_their_mean():
     """Every state has two futures, x + 1 and x - 1 (each with probability 1/2). Knowing which one saves 1/4 of
-    the reconstruction error per row (1 on x, mean over 4 dims) and costs the KL of about one bit (ln 2 = 0.69
-    nats): at robomimic's KL weight 1 the optimum ignores the latent and predicts the mean x; at the default
-    0.01 the latent carries the branch and the samples land on both futures."""
+    robomimic's raw reconstruction error per row (1 on x, mean over 4 dims; 1/8 in data stds, x's future having
+    std ~1.4) and costs the KL of about one bit (ln 2 = 0.69 nats): at robomimic's KL weight 1 the optimum ignores
+    the latent and predicts the mean, x; at the default 0.01 the latent carries the branch and the samples land on
+    both futures. Queried at x = 1.5: futures 0.5 and 2.5."""
     torch.manual_seed(0)
     state = torch.randn(2000, 4)
     subgoal = state + 0.05 * torch.randn(2000, 4)
     subgoal[:, 0] += torch.randint(0, 2, (2000,)) * 2.0 - 1.0
-    for kl_weight, scale, shares in ((gti.Args.kl_weight, subgoal.std(0), (0.2, 0.8)), (1.0, None, (0.0, 0.01))):
-        p, _ = gti_probe.train_planner(state, subgoal, kl_weight, scale, 1500, hidden=(64, 64), lr=1e-3)
-        x = p.sample(torch.zeros(500, 4))[:, 0]
-        for branch in (x > 0.5, x < -0.5):  # the sample is one of the two futures
-            assert shares[0] <= branch.float().mean() <= shares[1], (kl_weight, branch.float().mean())
+    query = torch.zeros(500, 4)
+    query[:, 0] = 1.5
+    near = lambda x, value: ((x - value).abs() < 0.3).float().mean()  # noqa: E731
+    default, _ = gti_probe.train_planner(state, subgoal, gti.Args.kl_weight, subgoal.std(0), 3000, (64, 64), 1e-3)
+    x = default.sample(query)[:, 0]
+    assert near(x, 0.5) >= 0.25 and near(x, 2.5) >= 0.25, (near(x, 0.5), near(x, 2.5))
+    robomimic, (_, _, kl_per_dim) = gti_probe.train_planner(state, subgoal, 1.0, None, 3000, (64, 64), 1e-3)
+    x = robomimic.sample(query)[:, 0]
+    assert near(x, 1.5) >= 0.9 and near(x, 0.5) + near(x, 2.5) <= 0.01 and max(kl_per_dim) < 0.01
     assert gti.Args.subgoal_scale == "std"
 
 
@@ -185,6 +190,9 @@ def test_bad_input_is_a_clear_error(tiny_dataset, tmp_path):
     proc = run_cli(["algorithms/gti.py", "--env", "pointmaze-medium", "--dataset-path", str(maze2d), "--run-dir",
                     str(tmp_path)], check=False)
     assert proc.returncode != 0 and "trains on crossing data" in proc.stderr
+    proc = run_cli(["algorithms/gti.py", "--dataset-path", str(data), "--subgoal-scale", "minmax", "--run-dir",
+                    str(tmp_path)], check=False)
+    assert proc.returncode != 0 and "unknown --subgoal-scale 'minmax'" in proc.stderr
     with pytest.raises(SystemExit, match="unknown --prior"):
         gti.SubgoalPlanner(4, 3, (8,), "flow", 1)
 
@@ -234,12 +242,15 @@ def test_cli_runs_the_recurrent_low_level_policy(tiny_dataset, tmp_path):
 @pytest.mark.slow
 def test_on_the_crossing_the_trained_planner_proposes_both_tasks_next_states_where_they_share_the_corridor():
     """Stage 1's planner at the defaults (20k steps) on the built crossing (300 demonstrations per task), its
-    subgoals at states arriving in the corridor's exit cell from the south (benchmark.gti_probe: there the two
-    tasks' states are alike, a 5-NN classifier names the task 51% of the time, and their states 10 steps ahead are
-    not, 99%): each task's next states at least 20% of the samples."""
+    subgoals at states arriving in the corridor's exit cell from the south (benchmark.gti_probe), where a 5-NN
+    classifier cannot name the task from the state and can from the state 10 steps ahead: each task's next states
+    make at least 20% of the samples, most query states' own samples hold both, and the latent is used."""
     data, _ = mz.build_crossing("pointmaze-medium", np.random.default_rng(0), 0, episodes=300, quiet=True)
+    separable = gti_probe.exit_separability(data)
+    assert separable["state"] < 0.6 and separable["future"] > 0.9, separable
     result = gti_probe.measure(data, gti_probe.configs()["default"])
-    assert result["A"] >= 0.2 and result["B"] >= 0.2, result
+    assert result["A"] >= 0.2 and result["B"] >= 0.2 and result["queries_with_both"] >= 0.5, result
+    assert max(result["kl_per_dim"]) > 0.05, result["kl_per_dim"]
 
 
 def test_the_success_table_averages_each_policy_and_task_over_seeds_beside_the_random_policy(tmp_path):
