@@ -75,14 +75,16 @@ while IFS=$'\t' read -r env kind size; do
 done < <($PY "${GRID[@]}" --datasets)
 
 START=$(date +%s)
+SLURM_RC=0
 if [ "$TODO" -gt 0 ]; then
   if [ "$SLURM" = 1 ]; then
     command -v sbatch >/dev/null || { echo "error: --slurm but sbatch is not on PATH" >&2; exit 2; }
-    # one job array per resource group of the preset; returns when every array has finished (requeued runs
-    # resume from their checkpoints); the runs write the same files as a local run
-    $PY -m benchmark.slurm "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY" --tasks "$TASKS" --data "$DATA"
+    # one job array per resource group of the preset; returns when Slurm lists none of their tasks (requeued
+    # runs resume from their checkpoints), failing if a run has no summary; the runs write a local run's files
+    $PY -m benchmark.slurm "$PRESET" --run-dir "$RUN_DIR" --only "$ONLY" --tasks "$TASKS" --data "$DATA" || SLURM_RC=$?
   else
     printf '%s\n' "$COMMANDS" | OFFRL_RUN_DIR="$RUN_DIR" xargs -d '\n' -P "$WORKERS" -I{} bash benchmark/run_one.sh "{}"
   fi
 fi
-$PY -m benchmark.aggregate "$PRESET" --run-dir "$RUN_DIR" --data "$DATA" --elapsed $(( $(date +%s) - START ))
+$PY -m benchmark.aggregate "$PRESET" --run-dir "$RUN_DIR" --data "$DATA" --elapsed $(( $(date +%s) - START )) || exit $?
+exit "$SLURM_RC"

@@ -7,7 +7,8 @@ without the table: one CPU, 48 hours). The runs still to do are grouped by those
 DIR/commands-<time>-<i>.tsv and submitted as one array of benchmark/slurm.sbatch; --dry-run prints the sbatch lines
 instead. Every array task may be requeued (preemption, or its time limit: the batch script asks Slurm to requeue
 it a few minutes before the limit), and every run gets --resume, so a requeued run continues from its last
-checkpoint. Partition, account and the like come from Slurm's own input variables (SBATCH_PARTITION, ...).
+checkpoint. It returns once Slurm lists none of the arrays' tasks, and fails if a run then has no summary.json.
+Partition, account and the like come from Slurm's own input variables (SBATCH_PARTITION, ...).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def resources(preset: dict, algo: str) -> dict:
 
 def sbatch_argv(res: dict, commands_file: Path, n: int, run_dir: Path) -> list[str]:
     """The sbatch command of one resource group's array of n runs."""
-    return ["sbatch", "--wait", f"--array=0-{n - 1}", f"--cpus-per-task={res['cpus']}", f"--time={res['time']}",
+    return ["sbatch", "--wait", "--parsable", f"--array=0-{n - 1}", f"--cpus-per-task={res['cpus']}", f"--time={res['time']}",
             *([f"--gres=gpu:{res['gpus']}"] if res["gpus"] else []),
             f"--output={run_dir.resolve()}/logs/slurm-%A_%a.out",
             f"--export=ALL,OFFRL_COMMANDS={commands_file.resolve()},OFFRL_REPO={REPO}",
@@ -75,9 +76,24 @@ def main(argv=None) -> int:
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     for _, commands_file, lines in submissions:
         commands_file.write_text("".join(line + "\n" for line in lines))
-    # --wait: each sbatch returns when its whole array has finished (requeued tasks included)
-    procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL) for cmd, _, _ in submissions]
-    return max([proc.wait() for proc in procs], default=0)
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for cmd, _, _ in submissions]
+    codes = [proc.wait() for proc in procs]  # --wait: each sbatch returns when its array has finished ...
+    for proc in procs:  # ... or, seen under load, while a requeued task waits to start again
+        wait_for_array(proc.stdout.read().strip().split(";")[0])
+    unfinished = [name for _, _, lines in submissions for name, _, prefix in (line.split("\t") for line in lines)
+                  if not any(run_dir.glob(f"{prefix}__*/summary.json"))]
+    if unfinished:
+        print(f"error: {len(unfinished)} Slurm runs ended without a summary.json: {', '.join(unfinished)}; their "
+              f"logs are in {run_dir / 'logs'}, and running the preset again resumes them", file=sys.stderr)
+    return max(codes + [1 if unfinished else 0])
+
+
+def wait_for_array(job_id: str, poll_s: float = 5.0) -> None:
+    """Until squeue lists none of the array job's tasks (pending, requeued or running)."""
+    if not job_id:
+        return
+    while subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%i"], capture_output=True, text=True).stdout.strip():
+        time.sleep(poll_s)
 
 
 if __name__ == "__main__":
