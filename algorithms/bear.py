@@ -29,6 +29,7 @@ Where this script departs from the reference, and says so here:
     alpha step back-propagates the negated actor loss through actor and critics (here alpha's loss is
     -alpha (MMD - eps) with MMD detached, which gives alpha the same gradient and touches nothing else).
 Data convention: timeouts (time-limit ends) bootstrap, terminals do not (done = terminal only).
+Actions recorded unclipped (the `*-unclipped` kinds, mjrl's convention) are clipped to the action space on load.
 
 Speed: twin critics are one batched module, the VAE and actor samples for the MMD and the target
 are drawn in one call each, and critic, actor and multiplier share one backward and one Adam step
@@ -446,7 +447,8 @@ ENVS = {"hopper": ("Hopper-v5", -20.272305, 3234.3), "halfcheetah": ("HalfCheeta
         "pointmaze-medium": ("PointMaze_Medium-v3", 14.77, 465.51),
         "pointmaze-large": ("PointMaze_Large-v3", 5.84, 593.36)}
 KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert", "pure", "eps-1", "eps-3", "gauss-1", "gauss-3",
-         "maze2d", "crossing")
+         "pure-unclipped", "eps-1-unclipped", "eps-3-unclipped", "gauss-1-unclipped", "gauss-3-unclipped", "maze2d",
+         "crossing")
 REPO = Path(__file__).resolve().parents[1]
 COUNTS_THAT_MAY_BE_ZERO = ("seed", "threads", "eval_every", "eval_episodes")  # their help says what 0 means
 
@@ -588,9 +590,11 @@ def dataset_path(args) -> Path:
     return path
 
 
-def load_data(args) -> dict:
+def load_data(args, keep_unclipped_actions: bool = False) -> dict:
     """Load and check the data named by --env/--dataset, --dataset-path or --minari-id. Without --env: hopper,
-    or a Minari dataset's own env (its recorded env spec); an --env that contradicts the spec is an error."""
+    or a Minari dataset's own env (its recorded env spec); an --env that contradicts the spec is an error. A file
+    whose actions are recorded unclipped (attribute `actions_recorded`, mjrl's convention) gets them clipped to
+    the action space, the actions the env applied, unless `keep_unclipped_actions`."""
     if args.env is not None and args.env not in ENVS:
         raise DataError(f"unknown env '{args.env}'; choose one of {', '.join(ENVS)}.")
     if args.minari_id:
@@ -613,6 +617,7 @@ def load_data(args) -> dict:
         data["attrs"] |= {"file": str(path), "file_sha256": file_sha256(path)}  # config.json records which bytes
     env = make_env(args.env)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low, env.action_space.high
     env.close()
     got = (data["observations"].shape[1:], data["actions"].shape[1:])
     if got != ((obs_dim,), (act_dim,)):
@@ -622,18 +627,22 @@ def load_data(args) -> dict:
         if not np.isfinite(data[k]).all():
             raise DataError(f"the data's '{k}' contain NaN or inf ({(~np.isfinite(data[k])).sum()} values); "
                             f"rebuild or clean the file.")
+    if str(data["attrs"].get("actions_recorded", "as applied")) == "unclipped" and not keep_unclipped_actions:
+        data["actions"] = np.clip(data["actions"], low, high)
+        data["attrs"]["actions_clipped_on_load"] = True
     return data
 
 
 def dataset_kind(args, data: dict) -> str | None:
     """The data's kind (medium, medium-replay, ...), for a script's per-task settings: --dataset for a built
     dataset; else the file's own `dataset` attribute, or the kind that a D4RL file name or a Minari id carries
-    (hopper-medium-replay-v2.hdf5, mujoco/hopper/medium-v0); None where neither says."""
+    (hopper-medium-replay-v2.hdf5, mujoco/hopper/medium-v0); None where neither says. An `*-unclipped` kind
+    counts as its noisy kind (pure-unclipped: pure)."""
     if not (args.dataset_path or args.minari_id):
-        return args.dataset
+        return args.dataset.removesuffix("-unclipped")
     kind = data["attrs"].get("dataset")
     if kind is not None:
-        return kind.decode() if isinstance(kind, bytes) else str(kind)
+        return (kind.decode() if isinstance(kind, bytes) else str(kind)).removesuffix("-unclipped")
     name = Path(args.dataset_path).stem if args.dataset_path else args.minari_id
     found = re.search(r"(?:^|[-/])(random|medium-replay|medium-expert|medium|expert)-v\d+$", name)
     return found.group(1) if found else None

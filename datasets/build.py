@@ -12,7 +12,10 @@ The last line printed is the written file's path. Kinds:
   As in BRAC's official data configs (behavior_regularized_offline_rl/brac/configs/dcfg_*.py), a
   noisy kind is a mixture collected in three consecutive parts: 20% uniform random actions, 40% pi_p,
   40% noisy pi_p (`--noisy-mix brac`, the default); `--noisy-mix none` gives 100% noisy pi_p, the
-  single-policy reading of the definition (file name tagged `-nomix`).
+  single-policy reading of the definition (file name tagged `-nomix`). Each noisy kind has an `*-unclipped`
+  twin (pure-unclipped, ...) recorded as mjrl's sampler records MOReL's official data: pi_p read as a
+  linear-output Gaussian (its sample without the tanh), the Gaussian noise added unclipped, the action
+  recorded as drawn and applied clipped to the action space by the env (attribute `actions_recorded`).
 
 Actions are sampled from the stochastic policy, as D4RL did. `terminals` mark true terminations;
 `timeouts` mark time-limit ends and the cut at the end of the data. `medium-replay` is rebuilt,
@@ -35,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .envs import ENVS, MAZE_KINDS, NOISY_KINDS, POLICY_DIR, check_env, check_kind, data_dir, make_env, normalized_score
+from .envs import ENVS, MAZE_KINDS, NOISY_KINDS, POLICY_DIR, UNCLIPPED_KINDS, check_env, check_kind, data_dir, make_env, normalized_score
 from .load import platform_record
 from .policy import NumpyActor, sha256
 from .progress import progress
@@ -49,10 +52,11 @@ DEFAULT_SIZE = 1_000_000
 # tasks moved to a shared corridor run in the same direction (2).
 RECIPE_VERSION = {"random": 1, "medium": 2, "expert": 2, "medium-replay": 2, "medium-expert": 2,
                   "pure": 2, "eps-1": 3, "eps-3": 3, "gauss-1": 3, "gauss-3": 3, "maze2d": 1, "crossing": 2}
+RECIPE_VERSION |= {k: 1 for k in UNCLIPPED_KINDS}
 NOISY_MIX = {"brac": (0.2, 0.4, 0.4), "none": (0.0, 0.0, 1.0)}  # uniform random, pi_p, noisy pi_p
 # the shipped roles each kind rolls out (medium-replay: the replay snapshots)
 KIND_ROLES = {"random": [], "medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"]}
-KIND_ROLES |= {k: ["noisy"] for k in NOISY_KINDS}
+KIND_ROLES |= {k: ["noisy"] for k in NOISY_KINDS + UNCLIPPED_KINDS}
 GAUSS_CLIP = 1.0 - 1e-3  # BRAC's GaussianRandomSoftPolicy clips 1e-3 inside the action bounds
 
 
@@ -75,14 +79,23 @@ def policy_entry(env: str, role: str) -> dict:
 
 def default_path(env: str, kind: str, size: int | None, seed: int, noisy_mix: str = "brac") -> Path:
     """Named `offrl-...` so a built file cannot be mistaken for an original D4RL file."""
-    tag = ("" if size is None else f"-n{size}") + ("-nomix" if noisy_mix != "brac" and kind in NOISY_KINDS[1:] else "")
+    mixed = noisy_kind(kind) in NOISY_KINDS[1:]
+    tag = ("" if size is None else f"-n{size}") + ("-nomix" if noisy_mix != "brac" and mixed else "")
     return data_dir() / f"offrl-{env}-{kind}{tag}-s{seed}.hdf5"
 
 
+def noisy_kind(kind: str) -> str:
+    """The noisy kind an `*-unclipped` kind records differently (pure-unclipped -> pure); other kinds unchanged."""
+    return kind.removesuffix("-unclipped")
+
+
 def rollout(env_name: str, actor: NumpyActor | None, n: int, rng: np.random.Generator, seed: int,
-            eps: float = 0.0, gauss: float = 0.0, desc: str = "", quiet: bool = False) -> dict:
-    """n transitions from one env; the last step is flagged as a timeout if its episode is cut."""
+            eps: float = 0.0, gauss: float = 0.0, desc: str = "", quiet: bool = False, unclipped: bool = False) -> dict:
+    """n transitions from one env; the last step is flagged as a timeout if its episode is cut. unclipped: mjrl's
+    sampler, the policy's Gaussian sample without the tanh (and the Gaussian noise) recorded as drawn, the env
+    stepped with it clipped to the action space."""
     env = make_env(env_name)
+    low, high = env.action_space.low, env.action_space.high
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     out = {"observations": np.empty((n, obs_dim), np.float32), "actions": np.empty((n, act_dim), np.float32),
            "rewards": np.empty(n, np.float32), "next_observations": np.empty((n, obs_dim), np.float32),
@@ -93,12 +106,13 @@ def rollout(env_name: str, actor: NumpyActor | None, n: int, rng: np.random.Gene
         if actor is None:
             act = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:
-            act = actor.act(obs, rng)
+            act = actor.act(obs, rng, squash=not unclipped)
             if eps > 0 and rng.random() < eps:
                 act = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             if gauss > 0:
-                act = np.clip(act + gauss * rng.standard_normal(act_dim).astype(np.float32), -GAUSS_CLIP, GAUSS_CLIP)
-        next_obs, r, term, trunc, _ = env.step(act)
+                act = act + gauss * rng.standard_normal(act_dim).astype(np.float32)
+                act = act if unclipped else np.clip(act, -GAUSS_CLIP, GAUSS_CLIP)
+        next_obs, r, term, trunc, _ = env.step(np.clip(act, low, high) if unclipped else act)
         out["observations"][i], out["actions"][i], out["rewards"][i] = obs, act, r
         out["next_observations"][i], out["terminals"][i], out["timeouts"][i] = next_obs, term, trunc and not term
         obs = next_obs
@@ -197,13 +211,15 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
         attrs["replay_rebuilt"] = ("rebuilt by rolling out the SAC run's saved snapshots in the proportions "
                                    "its replay buffer received them, not the buffer itself")
     else:  # noisy kinds: BRAC's dcfg_* mixture, its three parts collected one after the other
-        eps = {"eps-1": 0.1, "eps-3": 0.3}.get(kind, 0.0)
-        gauss = {"gauss-1": 0.1, "gauss-3": 0.3}.get(kind, 0.0)
+        base, unclipped = noisy_kind(kind), kind in UNCLIPPED_KINDS
+        eps = {"eps-1": 0.1, "eps-3": 0.3}.get(base, 0.0)
+        gauss = {"gauss-1": 0.1, "gauss-3": 0.3}.get(base, 0.0)
         pi_p = actor_for("noisy")
-        mix = "none" if kind == "pure" else noisy_mix
+        mix = "none" if base == "pure" else noisy_mix
         n_random, n_pure = (int(n * f) for f in NOISY_MIX[mix][:2])  # BRAC's get_sample_counts rounding
         plan = [("uniform random", None, n_random, {}), ("pi_p", pi_p, n_pure, {}),
                 ("noisy pi_p", pi_p, n - n_random - n_pure, {"eps": eps, "gauss": gauss})]
+        plan = [(name, actor, count, noise | {"unclipped": unclipped}) for name, actor, count, noise in plan]
         parts, by_part = [], {}
         for j, (name, actor, count, noise) in enumerate(p for p in plan if p[2] > 0):
             part = rollout(env, actor, count, rng, seed + 1_000_000 * j, desc=f"{env}-{kind} {name}", quiet=quiet,
@@ -217,6 +233,8 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
                   "mix_fractions": "uniform random {}, pi_p {}, noisy pi_p {}".format(*NOISY_MIX[mix]),
                   "returns_by_part": json.dumps(by_part)}
 
+    # which action a row holds: the one the env stepped with, or mjrl's recorded sample (the env applied it clipped)
+    attrs["actions_recorded"] = "unclipped" if kind in UNCLIPPED_KINDS else "as applied"
     rets = complete_episode_returns(data)
     attrs |= {"behaviour_policy": ";".join(policies) or ("waypoint controller" if kind in MAZE_KINDS else "uniform random"),
               "n_transitions": len(data["rewards"]), "n_episodes": int((data["terminals"] | data["timeouts"]).sum()),
@@ -248,7 +266,7 @@ def stale_reason(path: str | Path, env: str, kind: str, noisy_mix: str = "brac")
         return f"it was built by recipe {attrs.get('recipe_version', 1)} of '{kind}'; the builder is at {RECIPE_VERSION[kind]}"
     if kind in MAZE_KINDS:
         return None  # no behaviour-policy file: the controller is code, versioned by the recipe
-    if kind in NOISY_KINDS[1:] and attrs.get("noisy_mix") != noisy_mix:
+    if noisy_kind(kind) in NOISY_KINDS[1:] and attrs.get("noisy_mix") != noisy_mix:
         return f"its noisy mix is '{attrs.get('noisy_mix')}', not '{noisy_mix}'"
     used = set(filter(None, str(attrs.get("behaviour_policy", "")).split(";"))) - {"uniform random"}
     man = load_manifest()["envs"].get(env, {})

@@ -19,8 +19,11 @@ ENVS: dict[str, tuple[str, float, float]] = {
 
 D4RL_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 NOISY_KINDS = ("pure", "eps-1", "eps-3", "gauss-1", "gauss-3")  # MOReL table / BRAC definitions
+# the noisy kinds with the actions recorded as mjrl's sampler records them (MOReL's official pipeline): pi_p's
+# Gaussian sample before any squash or clip, which the env applies clipped to the action space
+UNCLIPPED_KINDS = tuple(f"{k}-unclipped" for k in NOISY_KINDS)
 MAZE_KINDS = ("maze2d", "crossing")  # PointMaze only (datasets/maze.py)
-KINDS = D4RL_KINDS + NOISY_KINDS + MAZE_KINDS
+KINDS = D4RL_KINDS + NOISY_KINDS + UNCLIPPED_KINDS + MAZE_KINDS
 
 ROOT = Path(__file__).resolve().parent
 POLICY_DIR = ROOT / "policies"
@@ -45,7 +48,7 @@ def check_kind(kind: str, env: str | None = None) -> str:
     if kind not in KINDS:
         raise SystemExit(f"error: unknown dataset kind '{kind}'. Choose one of: {', '.join(KINDS)}.")
     if env is not None and is_maze(env) != (kind in MAZE_KINDS):
-        fits = MAZE_KINDS if is_maze(env) else D4RL_KINDS + NOISY_KINDS
+        fits = MAZE_KINDS if is_maze(env) else D4RL_KINDS + NOISY_KINDS + UNCLIPPED_KINDS
         raise SystemExit(f"error: dataset kind '{kind}' does not exist for {env}; choose one of: {', '.join(fits)}.")
     return kind
 

@@ -44,12 +44,14 @@ class NumpyActor:
         log_std = np.clip(dense(h, self.p["w_logstd"], self.p["b_logstd"]), LOG_STD_MIN, LOG_STD_MAX)
         return mu, log_std
 
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None, deterministic: bool = False):
-        """a = tanh(mu + std * eps), eps ~ N(0, I); deterministic: tanh(mu)."""
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None, deterministic: bool = False, squash: bool = True):
+        """a = tanh(mu + std * eps), eps ~ N(0, I); deterministic: tanh(mu). squash=False: the Gaussian's sample
+        mu + std * eps itself, unbounded (read as a linear-output Gaussian policy, as mjrl's are)."""
         mu, log_std = self.dist(obs)
         if deterministic or rng is None:
-            return tanh32(mu)
-        return tanh32(mu + exp32(log_std) * rng.standard_normal(mu.shape).astype(np.float32))
+            return tanh32(mu) if squash else mu
+        sample = mu + exp32(log_std) * rng.standard_normal(mu.shape).astype(np.float32)
+        return tanh32(sample) if squash else sample
 
 
 def dense(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:

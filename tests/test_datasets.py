@@ -44,7 +44,10 @@ def test_every_kind_builds_with_d4rl_layout(tiny_dataset, kind):
     # inside an episode s' is the next step's s; across a boundary it is not
     inside = ~(term | tout)[:-1]
     np.testing.assert_array_equal(nobs[:-1][inside], obs[1:][inside])
-    assert np.abs(f_actions(path)).max() <= 1.0
+    if kind.endswith("-unclipped"):  # mjrl's convention: pi_p's Gaussian sample, recorded before the env clips it
+        assert attrs["actions_recorded"] == "unclipped" and np.abs(f_actions(path)).max() > 1.0
+    else:
+        assert attrs["actions_recorded"] == "as applied" and np.abs(f_actions(path)).max() <= 1.0
     if kind not in ("medium-replay", "medium-expert", "crossing"):  # crossing: whole episodes, about TINY
         assert n == TINY
     if kind in ("eps-1", "eps-3", "gauss-1", "gauss-3"):
@@ -290,6 +293,46 @@ def test_noisy_kinds_are_bracs_mixture(tiny_dataset, tmp_path):
     assert path.endswith("offrl-hopper-eps-3-n300-nomix-s0.hdf5")
     with h5py.File(path) as f:
         assert f.attrs["noisy_mix"] == "none" and list(json.loads(f.attrs["returns_by_part"])) == ["noisy pi_p"]
+
+
+def test_unclipped_kinds_record_the_sample_and_step_the_env_with_it_clipped(tiny_dataset):
+    """pure-unclipped draws what pure draws (same seed, same rng stream up to the first fall): pure's action is
+    tanh of the recorded one; the env's next state follows from the recorded action clipped to [-1, 1]. The
+    gauss noise is added unclipped, and the mixture keeps BRAC's parts."""
+    from datasets.envs import make_env
+    from datasets.policy import tanh32
+
+    applied, unclipped = load_hdf5(tiny_dataset("hopper", "pure")), load_hdf5(tiny_dataset("hopper", "pure-unclipped"))
+    np.testing.assert_array_equal(applied["observations"][0], unclipped["observations"][0])
+    np.testing.assert_array_equal(applied["actions"][0], tanh32(unclipped["actions"][0]))
+    outside = np.abs(unclipped["actions"]) > 1
+    assert 0.05 < outside.mean() < 0.6, outside.mean()  # pi_p's pre-tanh sample leaves [-1, 1] often
+    env = make_env("hopper")
+    obs, _ = env.reset(seed=0)
+    for t in range(20):
+        np.testing.assert_array_equal(obs.astype(np.float32), unclipped["observations"][t])
+        obs, *_ = env.step(np.clip(unclipped["actions"][t], -1.0, 1.0))
+        np.testing.assert_array_equal(obs.astype(np.float32), unclipped["next_observations"][t])
+    with h5py.File(tiny_dataset("hopper", "gauss-3-unclipped")) as f:
+        parts, actions = json.loads(f.attrs["returns_by_part"]), f["actions"][()]
+    assert list(parts) == ["uniform random", "pi_p", "noisy pi_p"]
+    assert np.abs(actions[:TINY // 5]).max() <= 1.0 < np.abs(actions[TINY // 5:]).max()
+
+
+def test_scripts_clip_unclipped_actions_on_load_and_morel_keeps_them(tiny_dataset):
+    from tests.conftest import load_script
+
+    path = str(tiny_dataset("hopper", "eps-1-unclipped"))
+    recorded = load_hdf5(path)["actions"]
+    assert np.abs(recorded).max() > 1.0
+    bc, morel = load_script("bc"), load_script("morel")
+    clipped = bc.load_data(bc.Args(dataset_path=path))
+    np.testing.assert_array_equal(clipped["actions"], np.clip(recorded, -1.0, 1.0))
+    assert clipped["attrs"]["actions_clipped_on_load"]
+    assert bc.dataset_kind(bc.Args(dataset_path=path), clipped) == "eps-1"  # per-task settings follow eps-1
+    kept = morel.load_data(morel.Args(dataset_path=path), keep_unclipped_actions=True)
+    np.testing.assert_array_equal(kept["actions"], recorded)
+    assert "load_data(args, keep_unclipped_actions=True)" in open(morel.__file__).read()
 
 
 def test_stale_files_are_told_apart(tiny_dataset, tmp_path):

@@ -313,3 +313,29 @@ def test_dynamics_from_reuses_another_runs_fit(tiny_dataset, tmp_path):
     torch.save(mid_fit, tmp_path / "mid.pt")
     p = run_cli([*common, "--run-dir", str(tmp_path / "c"), "--dynamics-from", str(tmp_path / "mid.pt")], check=False)
     assert p.returncode != 0 and "holds no finished fit" in p.stderr, p.stderr[-500:]
+
+
+def test_morel_table_reads_each_variant_and_the_model_to_real_ratio(tmp_path):
+    """Two hand-made runs: the ratio is the mean model return over the last 10 x last iterations over the mean
+    real return of the last `last` evaluations; the variant comes from the config."""
+    from benchmark.morel_table import table
+
+    def run(name, dataset, model_returns, real_returns, **config):
+        d = tmp_path / "runs" / name
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"dataset": dataset, "pessimism_coef": 0.5} | config))
+        rows = [{"step": 0, "train/threshold": 0.05}]
+        for i, (m, r) in enumerate(zip(model_returns, real_returns)):
+            rows += [{"step": 10 * i + k, "train/model_return": m, "train/halted_fraction": 0.1} for k in range(1, 11)]
+            rows.append({"step": 10 * (i + 1), "eval/return_mean": r, "eval/normalized_score": r / 10})
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (d / "summary.json").write_text(json.dumps({"final_normalized_score": real_returns[-1] / 10,
+                                                    "total_steps": 10 * len(real_returns)}))
+
+    run("morel__hopper-pure__s0__a", "pure", [100, 900, 1100], [1000, 400, 100])
+    run("morel__hopper-pure__s0__b", "pure-unclipped", [500, 500, 500], [400, 500, 600], pessimism_coef=2.0,
+        clip_model_actions=True)
+    text = table([tmp_path / "runs"], last=2).splitlines()
+    assert text[2] == "| pure | v2 default | 100 (10.0) | 1000 (100.0), 10 | 4.00 | 10.0 % | 0.0500 |"  # 1000 / 250
+    assert text[3].startswith("| pure | data recorded unclipped (mjrl), threshold max / 2, model actions clipped | "
+                              "600 (60.0) | 600 (60.0), 30 | 0.91 |")  # 500 / 550
