@@ -36,11 +36,11 @@ Where this departs from ICQ-MA/ (SMAC, discrete actions; no flag restores these)
     weights: the batch size when uniform, 1 when one-hot) show whether the weights collapse.
 Data convention: the env's single-agent dataset factorised with MaMuJoCo's own maps into each agent's local
 observation and action, the global state (the single-agent observation) and the team reward; terminals do not
-bootstrap (unclipped actions, the `*-unclipped` kinds, clipped to the action space); a segment that reaches a
-timeout bootstraps from the trajectory's last state-action. Evaluation runs the MaMuJoCo env, each actor on the same
-factorisation of the single-agent observation (the inputs it trained on; MaMuJoCo's own local observations differ:
-Walker2d's are not velocity-clipped as Walker2d-v5's). Ant is not offered: MaMuJoCo's Ant observes contact forces
-this project's Ant data does not record.
+bootstrap; a segment that reaches a timeout bootstraps from the trajectory's last state-action. Evaluation runs the
+MaMuJoCo env, each actor on the same factorisation of the single-agent observation (the inputs it trained on;
+MaMuJoCo's own local observations differ: Walker2d's are not velocity-clipped as Walker2d-v5's). Ant is not offered:
+MaMuJoCo's Ant observes contact forces this project's Ant data does not record. Unclipped actions (the `*-unclipped`
+kinds) are clipped to the action space on load.
 
     python algorithms/icq_ma.py --env halfcheetah-2x3 --dataset medium
 """

@@ -97,8 +97,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raise SystemExit(f"error: {path} is missing; build it with python -m datasets.build --env {args.env} "
                          f"--dataset {args.dataset} --seed {seed}, or pass --{name}-file.")
     device = torch.device("cpu")
-    train = dt.Segments(dt.load_hdf5(files["train"]), args, device)
-    heldout = dt.Segments(dt.load_hdf5(files["heldout"]), args, device)
+    loaded = {name: dt.load_hdf5(path) for name, path in files.items()}
+    for d in loaded.values():  # as dt.py's load_data: actions recorded unclipped are scored as the env applied them
+        if str(d["attrs"].get("actions_recorded", "as applied")) == "unclipped":
+            d["actions"] = d["actions"].clip(-1.0, 1.0)
+    train = dt.Segments(loaded["train"], args, device)
+    heldout = dt.Segments(loaded["heldout"], args, device)
     restandardise(heldout, train)
     batches = {name: fixed_segments(s, a.batches, args.batch_size, seed=123)
                for name, s in (("train", train), ("heldout", heldout))}

@@ -233,8 +233,8 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
                   "mix_fractions": "uniform random {}, pi_p {}, noisy pi_p {}".format(*NOISY_MIX[mix]),
                   "returns_by_part": json.dumps(by_part)}
 
-    # which action a row holds: the one the env stepped with, or mjrl's recorded sample (the env applied it clipped)
-    attrs["actions_recorded"] = "unclipped" if kind in UNCLIPPED_KINDS else "as applied"
+    if kind in UNCLIPPED_KINDS:  # rows hold mjrl's recorded sample, applied clipped; without it, the applied action
+        attrs["actions_recorded"] = "unclipped"
     rets = complete_episode_returns(data)
     attrs |= {"behaviour_policy": ";".join(policies) or ("waypoint controller" if kind in MAZE_KINDS else "uniform random"),
               "n_transitions": len(data["rewards"]), "n_episodes": int((data["terminals"] | data["timeouts"]).sum()),
@@ -299,7 +299,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", required=True, help=f"one of {', '.join(ENVS)}")
     p.add_argument("--dataset", required=True, help="random, medium, medium-replay, medium-expert, expert, "
-                                                     "pure, eps-1, eps-3, gauss-1, gauss-3; PointMaze: maze2d, crossing")
+                                                     "pure, eps-1, eps-3, gauss-1, gauss-3 (each also as <kind>-unclipped); "
+                                                     "PointMaze: maze2d, crossing")
     p.add_argument("--size", type=int, default=None, help="transitions (default 1M; medium-replay: the buffer's size; crossing: about this many, "
                                                            "default 300 episodes per task)")
     p.add_argument("--seed", type=int, default=0)

@@ -31,6 +31,9 @@ def export(path: str, dataset_id: str):
     from minari.data_collector import EpisodeBuffer
 
     data = load_hdf5(path)
+    if str(data["attrs"].get("actions_recorded", "as applied")) == "unclipped":
+        raise SystemExit(f"error: {path} records its actions unclipped (mjrl's convention), which a Minari dataset "
+                         "cannot say; export the kind without -unclipped instead.")
     env = str(data["attrs"].get("env", ""))
     if env not in ENVS:
         raise SystemExit(f"error: {path} does not record which env it is from (attribute 'env').")

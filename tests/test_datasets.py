@@ -47,10 +47,10 @@ def test_every_kind_builds_with_d4rl_layout(tiny_dataset, kind):
     if kind.endswith("-unclipped"):  # mjrl's convention: pi_p's Gaussian sample, recorded before the env clips it
         assert attrs["actions_recorded"] == "unclipped" and np.abs(f_actions(path)).max() > 1.0
     else:
-        assert attrs["actions_recorded"] == "as applied" and np.abs(f_actions(path)).max() <= 1.0
+        assert "actions_recorded" not in attrs and np.abs(f_actions(path)).max() <= 1.0
     if kind not in ("medium-replay", "medium-expert", "crossing"):  # crossing: whole episodes, about TINY
         assert n == TINY
-    if kind in ("eps-1", "eps-3", "gauss-1", "gauss-3"):
+    if kind.removesuffix("-unclipped") in ("eps-1", "eps-3", "gauss-1", "gauss-3"):
         assert attrs["eps"] + attrs["gauss_std"] > 0
 
 
@@ -309,14 +309,16 @@ def test_unclipped_kinds_record_the_sample_and_step_the_env_with_it_clipped(tiny
     assert 0.05 < outside.mean() < 0.6, outside.mean()  # pi_p's pre-tanh sample leaves [-1, 1] often
     env = make_env("hopper")
     obs, _ = env.reset(seed=0)
-    for t in range(20):
+    for t in range(20):  # the reward's control cost is on the applied action (MuJoCo clamps the motors either way)
         np.testing.assert_array_equal(obs.astype(np.float32), unclipped["observations"][t])
-        obs, *_ = env.step(np.clip(unclipped["actions"][t], -1.0, 1.0))
+        obs, reward, *_ = env.step(np.clip(unclipped["actions"][t], -1.0, 1.0))
         np.testing.assert_array_equal(obs.astype(np.float32), unclipped["next_observations"][t])
+        assert np.float32(reward) == unclipped["rewards"][t]
     with h5py.File(tiny_dataset("hopper", "gauss-3-unclipped")) as f:
         parts, actions = json.loads(f.attrs["returns_by_part"]), f["actions"][()]
     assert list(parts) == ["uniform random", "pi_p", "noisy pi_p"]
-    assert np.abs(actions[:TINY // 5]).max() <= 1.0 < np.abs(actions[TINY // 5:]).max()
+    noisy = actions[3 * TINY // 5:]  # the noisy part: pi_p's sample plus N(0, 0.3^2), neither clipped
+    assert np.abs(actions[:TINY // 5]).max() <= 1.0 and (np.abs(noisy) > 1.0 + 1e-3).mean() > 0.05
 
 
 def test_scripts_clip_unclipped_actions_on_load_and_morel_keeps_them(tiny_dataset):
@@ -438,3 +440,11 @@ def test_build_progress_in_a_log_is_a_plain_line_per_tenth(capsys, monkeypatch):
     assert [l.split(",")[0] for l in lines] == [f"hopper-pure: {k}/30 steps" for k in range(3, 31, 3)]
     assert "\r" not in "".join(lines) and list(progress(5, "quiet", quiet=True)) == list(range(5))
     assert capsys.readouterr().err == ""
+
+
+def test_minari_export_refuses_actions_recorded_unclipped(tiny_dataset):
+    """A Minari dataset has no field for mjrl's convention, so an *-unclipped file is not exported as if applied."""
+    from datasets.minari_export import export
+
+    with pytest.raises(SystemExit, match="unclipped"):
+        export(str(tiny_dataset("hopper", "pure-unclipped")), "offrl/hopper/pure-unclipped-v0")

@@ -335,7 +335,10 @@ def test_morel_table_reads_each_variant_and_the_model_to_real_ratio(tmp_path):
     run("morel__hopper-pure__s0__a", "pure", [100, 900, 1100], [1000, 400, 100])
     run("morel__hopper-pure__s0__b", "pure-unclipped", [500, 500, 500], [400, 500, 600], pessimism_coef=2.0,
         clip_model_actions=True)
+    run("morel__hopper-medium__s0__c", "medium", [700, 700], [350, 350], pessimism_coef=3.0, horizon=1000)
     text = table([tmp_path / "runs"], last=2).splitlines()
-    assert text[2] == "| pure | v2 default | 100 (10.0) | 1000 (100.0), 10 | 4.00 | 10.0 % | 0.0500 |"  # 1000 / 250
+    assert text[2].startswith("| medium | horizon 1000 | 350 (35.0) |")  # the d4rl config's own 3.0 is its default
+    text = [text[0], text[1], *text[3:]]
+    assert text[2] == "| pure | official default | 100 (10.0) | 1000 (100.0), 10 | 4.00 | 10.0 % | 0.0500 |"  # 1000 / 250
     assert text[3].startswith("| pure | data recorded unclipped (mjrl), threshold max / 2, model actions clipped | "
                               "600 (60.0) | 600 (60.0), 30 | 0.91 |")  # 500 / 550

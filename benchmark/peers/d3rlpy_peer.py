@@ -73,6 +73,8 @@ def read_hdf5(path: str) -> tuple[d3rlpy.dataset.MDPDataset, dict]:
         arrays = {k: f[k][:] for k in ("observations", "actions", "rewards", "terminals")}
         timeouts = f["timeouts"][:] if "timeouts" in f else np.zeros(len(arrays["terminals"]))
         env = f.attrs.get("env", "")
+        if str(f.attrs.get("actions_recorded", "as applied")) == "unclipped":  # as our scripts load such files
+            arrays["actions"] = np.clip(arrays["actions"], -1.0, 1.0)
     terminal = arrays["terminals"].astype(bool)
     time_limit = timeouts.astype(bool) & ~terminal
     if not (terminal[-1] or time_limit[-1]):
