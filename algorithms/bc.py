@@ -12,8 +12,8 @@ Defaults follow d3rlpy's BC (so the two can be compared step for step): determin
 standardises them). `--top-fraction F` is the %BC of the Decision Transformer paper's tables: BC on
 the best trajectories by return that make up F of the timesteps (the DT code's pct_traj).
 Data convention: only states and actions are used (no bootstrapping); %BC splits trajectories at
-terminals and timeouts. Actions recorded
-unclipped (the `*-unclipped` kinds, mjrl's convention) are clipped to the action space on load.
+terminals and timeouts. Actions recorded unclipped (the `*-unclipped` kinds, mjrl's convention) are
+clipped to the action space on load.
 
 Results: benchmark/results/bc.md.
 

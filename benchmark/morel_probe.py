@@ -253,7 +253,8 @@ def extrapolation_report(path: Path, config: dict, n_rows: int, levels, data_pat
     import torch
 
     morel, model, scale, policy = load_models(path, config)
-    data = morel.load_hdf5(data_path) if data_path else morel.load_data(argparse.Namespace(**config), keep_unclipped_actions=True)
+    data = (morel.load_hdf5(data_path) if data_path
+            else morel.load_data(argparse.Namespace(**config), keep_unclipped_actions=True))
     obs = torch.as_tensor(data["observations"], dtype=torch.float32) * scale
     actions = torch.as_tensor(data["actions"], dtype=torch.float32)
     next_obs = torch.as_tensor(data["next_observations"], dtype=torch.float32) * scale

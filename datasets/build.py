@@ -38,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .envs import ENVS, MAZE_KINDS, NOISY_KINDS, POLICY_DIR, UNCLIPPED_KINDS, check_env, check_kind, data_dir, make_env, normalized_score
+from .envs import (ENVS, MAZE_KINDS, NOISY_KINDS, POLICY_DIR, UNCLIPPED_KINDS, check_env, check_kind, data_dir,
+                   make_env, normalized_score)
 from .load import platform_record
 from .policy import NumpyActor, sha256
 from .progress import progress
@@ -219,11 +220,10 @@ def build(env: str, kind: str, size: int | None = None, seed: int = 0, out: str 
         n_random, n_pure = (int(n * f) for f in NOISY_MIX[mix][:2])  # BRAC's get_sample_counts rounding
         plan = [("uniform random", None, n_random, {}), ("pi_p", pi_p, n_pure, {}),
                 ("noisy pi_p", pi_p, n - n_random - n_pure, {"eps": eps, "gauss": gauss})]
-        plan = [(name, actor, count, noise | {"unclipped": unclipped}) for name, actor, count, noise in plan]
         parts, by_part = [], {}
         for j, (name, actor, count, noise) in enumerate(p for p in plan if p[2] > 0):
             part = rollout(env, actor, count, rng, seed + 1_000_000 * j, desc=f"{env}-{kind} {name}", quiet=quiet,
-                           **noise)
+                           unclipped=unclipped, **noise)
             parts.append(part)
             r = complete_episode_returns(part)
             by_part[name] = {"transitions": count, "episodes": len(r), "return_mean": float(np.mean(r)),
