@@ -21,10 +21,11 @@ could tell the policy's real states from the data's. The data is what the run's 
 scripts find it (the built file under OFFRL_DATA_DIR, rebuilt first if stale), so probe with the run's data in place.
 With `--extrapolation` (a checkpoint or a dynamics.pt: the fitted models alone suffice) it measures how the models
 extrapolate past the action bounds, which an unclipped planner's Gaussian actions reach: on `--rows` dataset rows,
-the in-range actions (the one-step error against the real next state), the same rows with one random action entry
-set to +-L for each of `--levels`, and, where the checkpoint holds a policy, its sampled actions that leave the
-bounds; for each, the prediction change ||f(s, a) - f(s, clip(a))|| (mean over the models), the models'
-disagreement, and the share of rows USAD would halt (above the threshold of the run's own rule).
+the data's actions (the one-step error against the real next state; on data recorded unclipped, also its rows with
+an entry out of range, on which the models learned what the env's clipping does), the same rows' applied actions
+with one random entry set to +-L for each of `--levels`, and, where the checkpoint holds a policy, its sampled
+actions that leave the bounds; for each, the prediction change ||f(s, a) - f(s, clip(a))|| (mean over the models),
+the models' disagreement, and the share of rows USAD would halt (above the threshold of the run's own rule).
 """
 from __future__ import annotations
 
@@ -210,35 +211,45 @@ def one_entry_out_of_range(actions, level: float, generator):
 
 def extrapolation_rows(model, obs, actions, next_obs, threshold: float, levels=(2.0, 3.0, 5.0), policy=None,
                        seed: int = 0) -> list[dict]:
-    """For the data's actions, each level's one-entry-out-of-range actions and the policy's out-of-range samples:
-    the median prediction change ||f(s, a) - f(s, clip(a))|| (mean over the models), the median disagreement
-    (USAD's), the share of rows above `threshold`, and for the data's own actions the
-    median one-step error ||f(s, a) - s'||. `model(obs, actions)` returns (n, B, D) next states first."""
+    """For the data's actions (and, where some are out of range, those rows alone), each level's one-entry-out-of-
+    range actions (set on the clipped data actions) and the policy's out-of-range samples: the median prediction
+    change ||f(s, a) - f(s, clip(a))|| (mean over the models), the median disagreement (USAD's), the share of rows
+    above `threshold`, and for the data's own actions the median one-step error ||f(s, a) - s'||.
+    `model(obs, actions)` returns (n, B, D) next states first."""
     import torch
 
     sys.path.insert(0, str(REPO / "algorithms"))
     import morel
 
     generator = torch.Generator().manual_seed(seed)
-    cases = [("data (in range)", obs, actions)]
-    cases += [(f"one entry at +-{level:g}", obs, one_entry_out_of_range(actions, level, generator)) for level in levels]
+    outside = (actions.abs() > 1.0).any(-1)  # only data recorded unclipped (the *-unclipped kinds) has such rows
+    if outside.any():  # the models trained on these: did they learn that the env clips?
+        cases = [("data, as recorded", obs, actions, next_obs),
+                 (f"data rows with an entry out of range ({int(outside.sum())} of {len(obs)})", obs[outside],
+                  actions[outside], next_obs[outside])]
+    else:
+        cases = [("data (in range)", obs, actions, next_obs)]
+    in_range = actions.clamp(-1.0, 1.0)  # the levels move one entry of the applied action, so only it is out of range
+    cases += [(f"one entry at +-{level:g}", obs, one_entry_out_of_range(in_range, level, generator), None)
+              for level in levels]
     if policy is not None:
         with torch.no_grad():
             noise = torch.randn(actions.shape, generator=generator)
             sampled = policy(obs) + policy.log_std.exp() * noise  # the planner's Gaussian actions, unclipped
         out = (sampled.abs() > 1.0).any(-1)
         if out.any():
-            cases.append((f"the policy's samples out of range ({int(out.sum())} of {len(obs)})", obs[out], sampled[out]))
+            cases.append((f"the policy's samples out of range ({int(out.sum())} of {len(obs)})", obs[out], sampled[out],
+                          None))
     rows = []
     with torch.no_grad():
-        for name, s, a in cases:
+        for name, s, a, s_next in cases:
             pred = model(s, a)[0]
             change = (pred - model(s, a.clamp(-1.0, 1.0))[0]).norm(dim=-1).mean(0)
             disc = morel.disagreement(pred)
             row = {"actions": name, "rows": len(s), "change": change.median().item(), "disc": disc.median().item(),
                    "halted": (disc > threshold).float().mean().item()}
-            if name.startswith("data"):
-                row["error"] = (pred - next_obs).norm(dim=-1).mean(0).median().item()
+            if s_next is not None:
+                row["error"] = (pred - s_next).norm(dim=-1).mean(0).median().item()
             rows.append(row)
     return rows
 

@@ -705,6 +705,32 @@ def test_morel_probe_extrapolation_by_hand():
     assert policy_row["change"] == pytest.approx(2.0 * 5.0, rel=1e-4)
 
 
+def test_morel_probe_extrapolation_on_data_recorded_unclipped():
+    """Data with actions out of range (the *-unclipped kinds): the probe adds a row for those data rows alone and
+    sets the levels on the clipped actions. A model that saturates as the env does, f(s, a) = s + clip(a) W, shows
+    no change anywhere and no one-step error; the linear model of the test above shows, on the out-of-range rows,
+    the change ||(a - clip(a)) W|| = 5 x 0.5 (one entry at 1.5) and, at each level, 5 (L - 1) as on in-range data."""
+    import torch
+
+    from benchmark import morel_probe
+
+    W = torch.tensor([[3.0, 4.0], [4.0, -3.0]])
+    saturating = lambda obs, actions: ((obs + actions.clamp(-1, 1) @ W).expand(3, -1, -1), None)
+    linear = lambda obs, actions: ((obs + actions @ W).expand(3, -1, -1), None)
+    obs, actions = torch.randn(6, 2), torch.rand(6, 2) * 2 - 1
+    actions[:2, 0] = torch.tensor([1.5, -1.5])
+    next_obs = obs + actions.clamp(-1, 1) @ W  # the env applied the clipped action
+    rows = morel_probe.extrapolation_rows(saturating, obs, actions, next_obs, 0.1, levels=(3.0,))
+    assert [r["actions"] for r in rows] == ["data, as recorded", "data rows with an entry out of range (2 of 6)",
+                                            "one entry at +-3"]
+    assert [r["rows"] for r in rows] == [6, 2, 6]
+    assert all(r["change"] == pytest.approx(0.0, abs=1e-6) for r in rows)
+    assert rows[0]["error"] == pytest.approx(0.0, abs=1e-6) and rows[1]["error"] == pytest.approx(0.0, abs=1e-6)
+    rows = morel_probe.extrapolation_rows(linear, obs, actions, next_obs, 0.1, levels=(3.0,))
+    assert rows[1]["change"] == pytest.approx(2.5) and rows[1]["error"] == pytest.approx(2.5)
+    assert rows[2]["change"] == pytest.approx(10.0)
+
+
 def test_morel_probe_extrapolation_runs_on_a_dynamics_file(tiny_dataset, tmp_path, capsys):
     """--extrapolation on a run's dynamics.pt (no policy needed): the data's row has no change and the threshold is
     the run's own (max disagreement / --pessimism-coef over the data)."""
