@@ -729,6 +729,12 @@ def test_morel_probe_extrapolation_on_data_recorded_unclipped():
     rows = morel_probe.extrapolation_rows(linear, obs, actions, next_obs, 0.1, levels=(3.0,))
     assert rows[1]["change"] == pytest.approx(2.5) and rows[1]["error"] == pytest.approx(2.5)
     assert rows[2]["change"] == pytest.approx(10.0)
+    # every entry at 1.5: the level moves one entry of the clipped action (5 x 2), not of the recorded one
+    # (which would leave the other entry at 1.5: 5 x sqrt(2^2 + 0.5^2))
+    everywhere = torch.full((6, 2), 1.5)
+    rows = morel_probe.extrapolation_rows(linear, obs, everywhere, obs + W.sum(0), 0.1, levels=(3.0,))
+    assert rows[1]["actions"] == "data rows with an entry out of range (6 of 6)"
+    assert rows[2]["change"] == pytest.approx(10.0)
 
 
 def test_morel_probe_extrapolation_runs_on_a_dynamics_file(tiny_dataset, tmp_path, capsys):
