@@ -34,14 +34,14 @@ Departures from the official code, each with the flag that restores it where one
     neither dropped below 5 steps nor padded to 4 (no flag);
   - the last policy is the result (the code keeps the best by real-env score, evaluated on 4 episodes each
     iteration; `--eval-every 1 --eval-episodes 4` evaluates as it does).
-An option, not a departure: `--clip-model-actions` feeds the models the action clipped to [-1, 1], as the env applies
-it (the code clamps at +-100 only, so the models extrapolate where the policy's mean leaves the data's range).
+  - the models get the planner's action clipped to [-1, 1] as the env applies it, except on data recorded unclipped
+    (mjrl's convention), whose models learn the env's clipping; models fitted on in-range data extrapolate past +-1
+    and the code's planner exploits them (benchmark/results/morel.md). `--clip-model-actions False`: the code's.
 Data convention: the models learn s' for every transition; terminals and timeouts end dataset paths, whose first
 states are the start states; the pessimistic MDP terminates where the env would. The `*-unclipped` kinds'
 actions stay as recorded (mjrl's convention): models and BC start learn the action drawn, which the env clipped.
-Resume: `--resume` continues an interrupted dynamics fit (checkpoint.pt every `--fit-checkpoint-every` epochs); the
-fitted models go to RUN/dynamics.pt, kept after the run, and `--dynamics-from RUN/dynamics.pt` reuses them.
-Results: benchmark/results/morel.md.
+Resume: `--resume` continues an interrupted fit (checkpoint.pt every `--fit-checkpoint-every` epochs); the fitted
+models go to RUN/dynamics.pt, kept after the run, which `--dynamics-from` reuses. Results: benchmark/results/morel.md.
 
     python algorithms/morel.py --env hopper --dataset pure
 """
@@ -93,9 +93,10 @@ class Args:
     halt_reward: str = "0"
     """reward added once at the halting step: a number (code: 0); or 'paper', the paper's absorbing HALT state, whose
     reward r_min(D) - kappa recurs at every step left to the horizon (added at the halting step, discounted)"""
-    clip_model_actions: bool = False
-    """feed the models the sampled action clipped to the env's bounds [-1, 1], as the real env applies it (the
-    code feeds it clamped at +-100 only, so the models extrapolate where the policy's mean leaves the data's range)"""
+    clip_model_actions: bool | None = None
+    """True: feed the models the sampled action clipped to the env's bounds [-1, 1], as the env applies it; False:
+    the code's, clamped at +-100 only. Unset: True, unless the data records its actions unclipped (mjrl's
+    convention), whose models learned from the data what the env's clipping does"""
     dynamics_from: str | None = None
     """dynamics.pt (or a checkpoint.pt written after the fit) of an earlier morel.py run on the same data: take its
     fitted models and skip the fit (the threshold is recomputed with this run's options), so planner variants share
@@ -521,8 +522,8 @@ def npg_step(policy: GaussianMLPPolicy, obs, actions, advantages, args: Args):
 
 
 def resolve_config(args: Args, data: dict) -> None:
-    """Fill the options left unset with the official config's values (`--config`, or `auto`: by the data's kind),
-    so config.json records them, and check the planner's options."""
+    """Fill the options left unset with the official config's values (`--config`, or `auto`: by the data's kind)
+    and --clip-model-actions by the data's action convention, so config.json records them; check the planner's."""
     kind = dataset_kind(args, data)
     if args.config not in ("auto", *CONFIGS):
         raise SystemExit(f"error: unknown --config '{args.config}'; choose auto, {', '.join(CONFIGS)}.")
@@ -530,6 +531,8 @@ def resolve_config(args: Args, data: dict) -> None:
     for name, value in config.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
+    if args.clip_model_actions is None:
+        args.clip_model_actions = str(data["attrs"].get("actions_recorded", "as applied")) != "unclipped"
     if args.pessimism_coef <= 0:
         raise SystemExit(f"error: --pessimism-coef {args.pessimism_coef} must be > 0 (the threshold is max disagreement / it).")
     if args.horizon <= 0:

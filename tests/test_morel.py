@@ -278,6 +278,17 @@ def test_clip_model_actions_feeds_the_models_the_action_the_env_applies(clip):
     torch.testing.assert_close(actions.max(), torch.tensor(5.0), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("recorded, given, expected", [("as applied", None, True), ("unclipped", None, False),
+                                                        (None, None, True), ("as applied", False, False),
+                                                        ("unclipped", True, True)])
+def test_clip_model_actions_unset_follows_the_datas_action_convention(recorded, given, expected):
+    """Unset, --clip-model-actions clips where the data holds the actions the env applied (or says nothing) and
+    feeds the sampled action where the data records mjrl's unclipped samples; a value given is kept."""
+    args = morel.Args(dataset="pure", clip_model_actions=given)
+    morel.resolve_config(args, {"attrs": {} if recorded is None else {"actions_recorded": recorded}})
+    assert args.clip_model_actions is expected
+
+
 def test_dynamics_from_reuses_another_runs_fit(tiny_dataset, tmp_path):
     """A run writes its fitted models to dynamics.pt, which outlives the run (checkpoint.pt does not, without
     --save-model); a second run with --dynamics-from that file skips the fit (and writes no dynamics.pt of its own),
@@ -292,7 +303,7 @@ def test_dynamics_from_reuses_another_runs_fit(tiny_dataset, tmp_path):
     fitted = torch.load(a / "dynamics.pt", weights_only=True)
     assert set(fitted) == {"dynamics"}
     run_cli([*common, "--run-dir", str(tmp_path / "b"), "--dynamics-from", str(a / "dynamics.pt"),
-             "--clip-model-actions"])
+             "--clip-model-actions", "False"])
     (b,) = (tmp_path / "b").glob("morel__*")
     assert not (b / "dynamics.pt").exists()
     first, second = (torch.load(d / "checkpoint.pt", weights_only=True)["dynamics"] for d in (a, b))
