@@ -33,7 +33,7 @@ Departures from the official code, each with the flag that restores it where one
   - every transition is used for the fit and the threshold (the code drops each path's last one), and paths are
     neither dropped below 5 steps nor padded to 4 (no flag);
   - the last policy is the result (the code keeps the best by real-env score, evaluated on 4 episodes each
-    iteration; `--eval-every 1 --eval-episodes 4` evaluates as it does).
+    iteration; `--eval-every 1 --eval-episodes 4` evaluates as it does);
   - the models get the planner's action clipped to [-1, 1] as the env applies it, except on data recorded unclipped
     (mjrl's convention), whose models learn the env's clipping; models fitted on in-range data extrapolate past +-1
     and the code's planner exploits them (benchmark/results/morel.md). `--clip-model-actions False`: the code's.
