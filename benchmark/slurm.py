@@ -7,7 +7,8 @@ without the table: one CPU, 48 hours). The runs still to do are grouped by those
 DIR/commands-<time>-<i>.tsv and submitted as one array of benchmark/slurm.sbatch; --dry-run prints the sbatch lines
 instead. Every array task may be requeued (preemption, or its time limit: the batch script asks Slurm to requeue
 it a few minutes before the limit), and every run gets --resume, so a requeued run continues from its last
-checkpoint. It returns once Slurm lists none of the arrays' tasks, and fails if a run then has no summary.json.
+checkpoint. It returns once Slurm, asked three times in a row, lists none of the arrays' tasks as still to run, and
+fails if a run then has no summary.json.
 Partition, account and the like come from Slurm's own input variables (SBATCH_PARTITION, ...).
 """
 from __future__ import annotations
@@ -88,12 +89,29 @@ def main(argv=None) -> int:
     return max(codes + [1 if unfinished else 0])
 
 
-def wait_for_array(job_id: str, poll_s: float = 5.0) -> None:
-    """Until squeue lists none of the array job's tasks (pending, requeued or running)."""
+FINISHED_STATES = {"COMPLETED", "CANCELLED", "FAILED", "TIMEOUT", "NODE_FAIL", "OUT_OF_MEMORY", "BOOT_FAIL", "DEADLINE"}
+
+
+def array_finished(job_id: str) -> bool | None:
+    """Whether every task of the array job has ended for good (a requeued task is PENDING or REQUEUED again); None
+    when squeue did not answer (slurmctld busy). `-t all` also lists tasks that ended a few minutes ago; after
+    that Slurm forgets the job ("Invalid job id")."""
+    p = subprocess.run(["squeue", "-h", "-t", "all", "-j", job_id, "-o", "%T"], capture_output=True, text=True)
+    if p.returncode != 0:
+        return True if "invalid job id" in p.stderr.lower() else None
+    return all(state in FINISHED_STATES for state in p.stdout.split())
+
+
+def wait_for_array(job_id: str, poll_s: float = 5.0, confirmations: int = 3) -> None:
+    """Until squeue answers, `confirmations` polls in a row, that none of the array job's tasks is pending, requeued
+    or running: a requeued task is between states for a moment, and a busy controller may not answer."""
     if not job_id:
         return
-    while subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%i"], capture_output=True, text=True).stdout.strip():
-        time.sleep(poll_s)
+    seen = 0
+    while seen < confirmations:
+        seen = seen + 1 if array_finished(job_id) else 0
+        if seen < confirmations:
+            time.sleep(poll_s)
 
 
 if __name__ == "__main__":

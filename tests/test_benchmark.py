@@ -252,7 +252,8 @@ def test_a_requeued_slurm_run_resumes_and_ends_as_an_uninterrupted_one(tmp_path)
         out, _ = proc.communicate(timeout=600)
     finally:
         proc.kill()
-    assert proc.returncode == 0, out
+    logs = "\n".join(f"--- {f.name}:\n{f.read_text()[-1500:]}" for f in sorted((slurm / "logs").glob("*")))
+    assert proc.returncode == 0, out + logs
     log = (slurm / "logs" / "bc__hopper-medium__s0.log").read_text()
     assert log.count("== ") == 2 and "resumed " in log, log[-2000:]  # two starts, the second from the checkpoint
     rows = {}
@@ -260,6 +261,36 @@ def test_a_requeued_slurm_run_resumes_and_ends_as_an_uninterrupted_one(tmp_path)
         (d,) = (tmp_path / name).glob("bc__*/metrics.jsonl")
         rows[name] = [{k: v for k, v in json.loads(l).items() if k != "wall_s"} for l in d.read_text().splitlines()]
     assert rows["slurm"] == rows["local"]
+
+
+FAKE_SQUEUE = """#!/usr/bin/env bash
+n=$(( $(cat "$0.calls" 2>/dev/null || echo 0) + 1 )); echo $n > "$0.calls"
+answer=$(sed -n "${n}p" "$0.answers")
+case "$answer" in
+  timeout) echo "slurm_load_jobs error: Socket timed out on send/recv operation" >&2; exit 1 ;;
+  invalid) echo "slurm_load_jobs error: Invalid job id specified" >&2; exit 1 ;;
+  *) printf '%s\\n' $answer ;;
+esac
+"""
+
+
+@pytest.mark.parametrize("answers, calls", [
+    (["timeout", "", "PENDING", "COMPLETED", "RUNNING COMPLETED", "COMPLETED", "CANCELLED COMPLETED", "FAILED"], 8),
+    (["REQUEUED", "invalid", "invalid", "invalid"], 4),
+])
+def test_the_slurm_wait_returns_only_once_squeue_has_said_three_times_that_no_task_is_left(tmp_path, monkeypatch,
+                                                                                            answers, calls):
+    """A requeued task is listed as nothing for a moment and a busy controller may not answer: neither ends the
+    wait, only three answers in a row with every task ended (or the job forgotten by Slurm)."""
+    from benchmark.slurm import wait_for_array
+
+    squeue = tmp_path / "squeue"
+    squeue.write_text(FAKE_SQUEUE)
+    squeue.chmod(0o755)
+    (tmp_path / "squeue.answers").write_text("\n".join(answers) + "\n")
+    monkeypatch.setenv("PATH", f"{tmp_path}:{os.environ['PATH']}")
+    wait_for_array("42", poll_s=0)
+    assert int((tmp_path / "squeue.calls").read_text()) == calls
 
 
 def test_slurm_dry_run_prints_one_array_per_resource_group(tmp_path):
