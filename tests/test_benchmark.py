@@ -280,7 +280,7 @@ esac
 ])
 def test_the_slurm_wait_returns_only_once_squeue_has_said_three_times_that_no_task_is_left(tmp_path, monkeypatch,
                                                                                             answers, calls):
-    """A requeued task is listed as nothing for a moment and a busy controller may not answer: neither ends the
+    """A requeued task may be listed as nothing for a moment and a busy controller may not answer: neither ends the
     wait, only three answers in a row with every task ended (or the job forgotten by Slurm)."""
     from benchmark.slurm import wait_for_array
 
